@@ -1,0 +1,21 @@
+# Two commands set up everything (see README.md):
+#   make run    -- create .venv, install jaxca, run the main job on its defaults
+#   make test   -- create .venv, install jaxca with test extras, run the test suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+.PHONY: install run test
+install: $(VENV)/.installed
+
+run: $(VENV)/.installed
+	$(PY) -m jaxca simulate
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q

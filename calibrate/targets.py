@@ -1,0 +1,37 @@
+"""The measured crest (paper Table 3) and errors against it, in mm."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Target:
+    """A crest to match: width and height in mm, with optional loss weights."""
+
+    width_mm: float = 155.0
+    height_mm: float = 30.0
+    width_weight: float = 1.0
+    height_weight: float = 1.0
+
+    def __post_init__(self):
+        for name in ("width_mm", "height_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        for name in ("width_weight", "height_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+
+
+EXPERIMENT = Target(155.0, 30.0)
+"""Table 3: mean of five pipe lifts, 155 mm wide and 30 mm high."""
+
+
+def relative_errors(width_mm: float, height_mm: float, target: Target = EXPERIMENT) -> dict:
+    """Signed relative errors ``(sim - target) / target`` of width and height."""
+    return {
+        "width": (width_mm - target.width_mm) / target.width_mm,
+        "height": (height_mm - target.height_mm) / target.height_mm,
+    }

@@ -1,0 +1,5 @@
+import sys
+
+from jaxca.cli import main
+
+sys.exit(main())

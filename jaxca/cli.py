@@ -1,0 +1,132 @@
+"""Command line: ``python -m jaxca simulate ...`` (see ``--help``)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from jaxca import metrics, scenes
+from jaxca.engine import simulate
+from jaxca.rules import RULES, get_rule
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _nonneg_int(s):
+    v = int(s)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _pos_int(s):
+    v = int(s)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m jaxca", description="Granular flow cellular automata (exact CA).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    s = sub.add_parser("simulate", help="run an ensemble of the exact CA and report the crest",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("--scene", choices=sorted(scenes.SCENES), default="cylinder",
+                   help="cylinder: pipe-lift collapse (Fig. 9); hourglass: Figs. 2-3")
+    s.add_argument("--rule", choices=sorted(RULES), default="moore", help="Table 1 (neumann) or Table 2 (moore)")
+    s.add_argument("--seeds", type=_pos_int, default=256, help="ensemble size")
+    s.add_argument("--seed", type=_nonneg_int, default=0, help="base seed; member i uses fold_in(key(seed), i)")
+    s.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells of 3.5 mm")
+    s.add_argument("--height-cells", type=_pos_int, default=14, help="cylinder block height, cells of 3.5 mm")
+    s.add_argument("--domain-width-cells", type=_pos_int, default=None,
+                   help="cylinder domain width in cells (default: block + 2 x height, the Moore run-out bound)")
+    s.add_argument("--lift-speed", type=float, default=None,
+                   help="cylinder pipe lift speed, rows per step (default: pipe removed at t = 0)")
+    s.add_argument("--max-steps", type=_nonneg_int, default=2000, help="step cap")
+    s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
+    s.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    return p
+
+
+def _make_scene(args):
+    if args.scene == "cylinder":
+        return scenes.cylinder(args.width_cells, args.height_cells, domain_width=args.domain_width_cells,
+                               lift_speed=args.lift_speed)
+    return scenes.hourglass()
+
+
+def run_simulate(args) -> dict:
+    scene = _make_scene(args)
+    rule = get_rule(args.rule)
+    t0 = time.perf_counter()
+    res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
+                   progress=not args.quiet)
+    wall = time.perf_counter() - t0
+    region = metrics.crop(res.occ, scene.region)
+    out = {
+        "scene": scene.name,
+        "rule": rule.name,
+        "seeds": args.seeds,
+        "seed": args.seed,
+        "shape_cells": list(scene.shape),
+        "grains": scene.n_grains,
+        **metrics.crest(region),
+        "settled": res.all_settled,
+        "settled_fraction": float(res.settled.mean()),
+        "steps": res.steps,
+        "settle_steps": {"mean": float(res.settle_step.mean()), "max": int(res.settle_step.max())},
+        "mass_conserved": res.mass_conserved,
+        "edge_hit": bool(res.edge_hit.any()),
+        "edge_hit_fraction": float(res.edge_hit.mean()),
+        "params": {k: float(v[0]) for k, v in res.params.items()},
+        "wall_s": wall,
+    }
+    if scene.name == "hourglass":
+        out["relief_cells"] = metrics.summary(metrics.relief_cells(region))
+        out["flank_angle_deg"] = metrics.summary(metrics.flank_angle_deg(region))
+    if args.plot:
+        from jaxca.plotting import plot_result
+
+        plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds")
+        out["plot"] = args.plot
+    return out
+
+
+def _text(out: dict) -> str:
+    w, h = out["width_mm"], out["height_mm"]
+    lines = [
+        f"{out['scene']} / {out['rule']}: {out['seeds']} seeds, {out['grains']} grains, lattice {out['shape_cells']}",
+        f"  crest width  {w['mean']:7.2f} mm  (std {w['std']:.2f}, sem {w['sem']:.2f})",
+        f"  crest height {h['mean']:7.2f} mm  (std {h['std']:.2f}, sem {h['sem']:.2f})",
+        f"  steps {out['steps']}, settled: {out['settled']} ({100 * out['settled_fraction']:.0f} % of runs),"
+        f" mass conserved: {out['mass_conserved']}, wall {out['wall_s']:.2f} s",
+    ]
+    if "relief_cells" in out:
+        lines.append(f"  relief {out['relief_cells']['mean']:.2f} cells, flank angle {out['flank_angle_deg']['mean']:.1f} deg")
+    if not out["settled"]:
+        lines.append("  note: the ensemble had not settled at the step cap (--max-steps)")
+    if out["edge_hit"]:
+        lines.append(f"  WARNING: grains reached the domain edge in {100 * out['edge_hit_fraction']:.0f} % of runs;"
+                     " widen the domain (--domain-width-cells)")
+    if "plot" in out:
+        lines.append(f"  plot written to {out['plot']}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        out = run_simulate(args)
+    except ValueError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=2) if args.json else _text(out))
+    return 0

@@ -1,0 +1,361 @@
+"""The synchronous update: propose, accept, commit (mass-exact by construction).
+
+One step of the CA, for any rule and any lattice dimension:
+
+1. **Propose.**  Every grain computes one proposed move from the *old*
+   state (:meth:`jaxca.rules.GravityRule.propose`).  Rules only propose
+   moves into vacant, non-solid cells.
+2. **Accept.**  Every vacant cell accepts at most one proposer: the lowest
+   acceptance rank first (a grain from straight above beats the diagonal or
+   sideways ones); within a rank the proposer whose random priority drawn
+   *at the target cell for that move direction* is largest wins; an exact
+   tie of the 32-bit priorities goes to the lower move index.
+3. **Commit.**  Each accepted grain leaves its source and fills its target.
+
+Each target takes at most one grain and each grain makes at most one move,
+so the grain count is exact.
+
+Randomness: step ``t`` of a run with key ``k`` draws
+``jax.random.bits(fold_in(k, t), (planes, *shape), uint32)`` (see
+:func:`step_bits`), usually a single 32-bit word per cell.  The word is cut
+into fields by :func:`bit_layout`: first the grain's own coin
+(``rule.coin_bits`` wide), then one 15-bit acceptance priority for each move
+that shares its rank with another move.  A tie of two 15-bit priorities
+(probability 2**-15 per contested cell) goes to the lower move index; that
+is the only bias in the tie-break.  A run is therefore a pure function of
+its key, and member ``i`` of an ensemble seeded ``s`` always uses
+``fold_in(key(s), i)``, whatever the ensemble size.
+
+The pure step is ``step(state, key, params) -> state`` from
+:func:`make_step`; :func:`simulate` runs an ensemble (``vmap`` over keys and
+parameters) until it has settled or hit its step cap.
+"""
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from dataclasses import dataclass
+from typing import Mapping, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxca.lattice import neighbour, row_index, side_edge_mask
+from jaxca.rules.base import GravityRule
+from jaxca.scenes import Scene, check_lift_speed
+
+
+class State(NamedTuple):
+    """CA state: ``occ`` bool ``(nz, nx[, ny])`` grains, ``t`` int32 step count."""
+
+    occ: jnp.ndarray
+    t: jnp.ndarray
+
+
+PRIO_BITS = 15
+"""Width of one acceptance-priority field."""
+
+
+def step_bits(key, t, shape, planes):
+    """The random bits of step ``t``: uint32 ``(planes, *shape)``."""
+    return jax.random.bits(jax.random.fold_in(key, t), (planes, *shape), jnp.uint32)
+
+
+@functools.lru_cache(maxsize=None)
+def bit_layout(coin_bits: int, ranks: tuple[int, ...]):
+    """Where each random field lives in a cell's words.
+
+    Returns ``(planes, coin, prio)`` where ``coin = (plane, shift, width)``
+    and ``prio[m]`` is ``(plane, shift, width)`` for a move whose rank class
+    has other members, or ``None`` for a move alone in its class (it never
+    needs a tie-break).  Fields never straddle two words.
+    """
+    fields = []
+    plane, shift = 0, 0
+
+    def alloc(width):
+        nonlocal plane, shift
+        if shift + width > 32:
+            plane, shift = plane + 1, 0
+        spec = (plane, shift, width)
+        shift += width
+        return spec
+
+    coin = alloc(coin_bits)
+    for r in ranks:
+        fields.append(alloc(PRIO_BITS) if ranks.count(r) > 1 else None)
+    return plane + 1, coin, tuple(fields)
+
+
+def bit_field(bits, spec):
+    """Extract ``(plane, shift, width)`` from uint32 ``bits (planes, *shape)``."""
+    plane, shift, width = spec
+    word = bits[plane] >> shift if shift else bits[plane]
+    return word if shift + width == 32 else word & ((1 << width) - 1)
+
+
+def accept_commit(occ, choice, moves, ranks, prio):
+    """Steps 2 and 3 of the update for any dimension.
+
+    Args:
+      occ: bool ``shape``, grains before the step.
+      choice: int8 ``shape``, proposals (0 stay, m = ``moves[m-1]``).
+      moves: static tuple of offsets.
+      ranks: static tuple, acceptance class per move (0 served first).
+      prio: per move, uint32 ``shape`` priority of move m at the target, or
+        ``None`` for a move alone in its rank class.
+
+    Returns:
+      bool ``shape``, grains after the step.
+    """
+    # incoming[m][c]: the grain at c - moves[m] proposes to move into c.
+    incoming = [neighbour(choice == m + 1, tuple(-o for o in d), False) for m, d in enumerate(moves)]
+    best_rank = functools.reduce(
+        jnp.minimum, [jnp.where(inc, r, len(moves)) for inc, r in zip(incoming, ranks)]
+    )
+    eligible = [inc & (best_rank == r) for inc, r in zip(incoming, ranks)]
+    best_prio = functools.reduce(
+        jnp.maximum,
+        [jnp.where(e, prio[m], jnp.uint32(0)) for m, e in enumerate(eligible) if prio[m] is not None],
+        jnp.uint32(0),
+    )
+    taken = jnp.zeros_like(occ)
+    leaving = jnp.zeros_like(occ)
+    for m, (d, e) in enumerate(zip(moves, eligible)):
+        win = e & ~taken if prio[m] is None else e & (prio[m] == best_prio) & ~taken
+        taken = taken | win
+        leaving = leaving | neighbour(win, d, False)
+    return (occ & ~leaving) | taken
+
+
+def _check_shape(scene: Scene, rule: GravityRule):
+    if scene.ndim != rule.ndim:
+        raise ValueError(f"rule {rule.name!r} is {rule.ndim}-D but scene {scene.name!r} is {scene.ndim}-D")
+
+
+def make_solid_fn(scene: Scene):
+    """``solid_at(t, params) -> bool array or None`` for the scene.
+
+    ``None`` means the scene has no solid cells at all, so no solid term is
+    compiled.  Only scenes with a pipe compile a lift schedule.
+    """
+    static = jnp.asarray(scene.solid) if scene.solid.any() else None
+    if scene.pipe is None:
+        return lambda t, params: static
+    pipe = jnp.asarray(scene.pipe)
+    rows = jnp.asarray(row_index(scene.shape), jnp.float32)
+
+    def solid_at(t, params):
+        wall = pipe & (rows >= params["lift_speed"] * t.astype(jnp.float32))
+        return wall if static is None else static | wall
+
+    return solid_at
+
+
+def make_schedule_done(scene: Scene):
+    """``done(t, params) -> bool``: is the solid geometry final at step t?"""
+    if scene.pipe is None:
+        return None
+    top = float(scene.pipe_top)
+    return lambda t, params: params["lift_speed"] * t.astype(jnp.float32) >= top
+
+
+def make_step(scene: Scene, rule: GravityRule):
+    """Build the pure one-step update of ``rule`` on ``scene``.
+
+    Returns:
+      ``step(state, key, params) -> state`` for one lattice; ``params`` is a
+      dict of scalar arrays named by ``scene.param_names + rule.param_names``.
+      ``vmap`` it over keys (an ensemble) and over params (a sweep).
+    """
+    _check_shape(scene, rule)
+    solid_at = make_solid_fn(scene)
+    planes, coin_spec, prio_spec = bit_layout(rule.coin_bits, rule.ranks)
+
+    def step(state: State, key, params) -> State:
+        occ, t = state
+        bits = step_bits(key, t, occ.shape, planes)
+        solid = solid_at(t, params)
+        blocked = occ if solid is None else occ | solid
+        choice = rule.propose(occ, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec))
+        prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
+        return State(accept_commit(occ, choice, rule.moves, rule.ranks, prio), t + 1)
+
+    return step
+
+
+def ensemble_keys(seed: int, n: int):
+    """Keys of an n-member ensemble: member i uses ``fold_in(key(seed), i)``."""
+    base = jax.random.key(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n, dtype=jnp.uint32))
+
+
+@functools.lru_cache(maxsize=64)
+def _runner(scene: Scene, rule: GravityRule):
+    """Jitted chunk runner for (scene, rule); everything traced is an argument."""
+    step = make_step(scene, rule)
+    done_fn = make_schedule_done(scene)
+    edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
+    spatial = tuple(range(1, scene.ndim + 1))
+    vstep = jax.vmap(step, in_axes=(State(0, None), 0, 0))
+
+    def run(occ, keys, params, t, last_move, edge_hit, t_stop):
+        def cond(c):
+            return (c[1] < t_stop) & c[4]
+
+        def body(c):
+            occ, t, last_move, edge_hit, _ = c
+            new = vstep(State(occ, t), keys, params).occ
+            moved = jnp.any(new != occ, axis=spatial)
+            last_move = jnp.where(moved, t, last_move)
+            edge_hit = edge_hit | jnp.any(new & edge, axis=spatial)
+            active = jnp.any(moved)
+            if done_fn is not None:
+                active = active | ~jnp.all(jax.vmap(done_fn, in_axes=(None, 0))(t, params))
+            return new, t + 1, last_move, edge_hit, active
+
+        return jax.lax.while_loop(cond, body, (occ, t, last_move, edge_hit, jnp.array(True)))
+
+    return jax.jit(run)
+
+
+@dataclass
+class Result:
+    """Outcome of :func:`simulate` for an ensemble of B members.
+
+    Attributes:
+      occ: bool ``(B, *shape)`` final grains.
+      steps: steps run (all members advance in lockstep).
+      settle_step: int ``(B,)`` steps each member needed (its last move + 1).
+      settled: bool ``(B,)`` member made no move in the last step run and its
+        geometry was final, i.e. it reached a fixed point.
+      edge_hit: bool ``(B,)`` a grain reached a side edge of the domain at
+        some step: the domain was too small and the crest is unreliable.
+      mass0, mass: grain counts before and after, ``(B,)``.
+      wall_s: wall-clock seconds of the run (compile included on first use).
+    """
+
+    scene: Scene
+    rule: GravityRule
+    occ: np.ndarray
+    steps: int
+    settle_step: np.ndarray
+    settled: np.ndarray
+    edge_hit: np.ndarray
+    mass0: np.ndarray
+    mass: np.ndarray
+    params: dict
+    wall_s: float
+
+    @property
+    def all_settled(self) -> bool:
+        return bool(np.all(self.settled))
+
+    @property
+    def mass_conserved(self) -> bool:
+        return bool(np.all(self.mass == self.mass0))
+
+
+def resolve_params(scene: Scene, rule: GravityRule, params: Optional[Mapping], n: int) -> dict:
+    """Fill defaults, validate outside jit, and broadcast each param to ``(n,)``."""
+    names = scene.param_names + rule.param_names
+    merged = dict(scene.default_params())
+    if hasattr(rule, "default_params"):
+        merged.update(rule.default_params())
+    for k, v in (params or {}).items():
+        if k not in names:
+            raise ValueError(f"unknown parameter {k!r} for scene {scene.name!r} and rule {rule.name!r}; expected {names}")
+        merged[k] = v
+    out = {}
+    for k in names:
+        v = np.asarray(merged[k], dtype=np.float32)
+        if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != n):
+            raise ValueError(f"parameter {k!r} must be a scalar or have shape ({n},), got {v.shape}")
+        if k == "lift_speed":
+            check_lift_speed(v)
+        elif hasattr(rule, "check_param"):
+            rule.check_param(k, v)
+        out[k] = jnp.broadcast_to(jnp.asarray(v), (n,))
+    return out
+
+
+def simulate(
+    scene: Scene,
+    rule: GravityRule,
+    *,
+    seeds: int = 1,
+    seed: int = 0,
+    keys=None,
+    params: Optional[Mapping] = None,
+    init=None,
+    max_steps: int = 2000,
+    chunk: int = 256,
+    progress: bool = False,
+) -> Result:
+    """Run an ensemble until every member has settled, or ``max_steps``.
+
+    Args:
+      scene, rule: static configuration.
+      seeds: ensemble size B (ignored when ``keys`` is given).
+      seed: base seed; member i uses ``fold_in(key(seed), i)``.
+      keys: optional ``(B,)`` array of PRNG keys instead of ``seed``/``seeds``.
+      params: traced parameters, each a scalar or a ``(B,)`` array (a sweep).
+      init: optional bool ``(B, *shape)`` or ``shape`` initial grains
+        (default ``scene.init``).
+      max_steps: step cap (>= 0).
+      chunk: steps per compiled call; progress is printed between chunks.
+      progress: print progress to stderr.
+    """
+    _check_shape(scene, rule)
+    if keys is None:
+        if isinstance(seeds, bool) or int(seeds) != seeds or seeds < 1:
+            raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
+        if int(seed) != seed or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        keys = ensemble_keys(int(seed), int(seeds))
+    n = keys.shape[0]
+    if int(max_steps) != max_steps or max_steps < 0:
+        raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+    occ0 = np.asarray(scene.init if init is None else init, dtype=bool)
+    if occ0.shape == scene.shape:
+        occ0 = np.broadcast_to(occ0, (n, *scene.shape))
+    if occ0.shape != (n, *scene.shape):
+        raise ValueError(f"init must have shape {scene.shape} or {(n, *scene.shape)}, got {occ0.shape}")
+    if np.any(occ0 & scene.solid) or (scene.pipe is not None and np.any(occ0 & scene.pipe)):
+        raise ValueError("initial grains overlap solid cells")
+    p = resolve_params(scene, rule, params, n)
+    run = _runner(scene, rule)
+
+    t0 = time.perf_counter()
+    occ = jnp.asarray(occ0)
+    t = jnp.int32(0)
+    last_move = jnp.full((n,), -1, jnp.int32)
+    edge_hit = jnp.zeros((n,), bool)
+    active = True
+    while active and int(t) < max_steps:
+        stop = min(int(t) + chunk, int(max_steps))
+        occ, t, last_move, edge_hit, active = run(occ, keys, p, t, last_move, edge_hit, jnp.int32(stop))
+        active = bool(active)
+        if progress:
+            print(f"\r  step {int(t)}/{max_steps}{'' if active else ' (settled)'}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    occ = np.asarray(jax.block_until_ready(occ))
+    wall = time.perf_counter() - t0
+    steps = int(t)
+    last_move = np.asarray(last_move)
+    spatial = tuple(range(1, scene.ndim + 1))
+    if scene.pipe is not None:
+        done = np.asarray(p["lift_speed"]) * np.float32(max(steps - 1, 0)) >= scene.pipe_top
+    else:
+        done = np.ones(n, bool)
+    settled = (steps > 0) & (last_move < steps - 1) & done
+    return Result(
+        scene=scene, rule=rule, occ=occ, steps=steps,
+        settle_step=last_move + 1, settled=settled,
+        edge_hit=np.asarray(edge_hit), mass0=occ0.sum(axis=spatial),
+        mass=occ.sum(axis=spatial), params={k: np.asarray(v) for k, v in p.items()},
+        wall_s=wall,
+    )

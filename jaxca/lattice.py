@@ -1,0 +1,88 @@
+"""The lattice: cells, units and neighbour reads (paper Section 5, Fig. 9).
+
+A lattice is an array of cells.  Axis 0 is vertical and its index counts
+upward from the floor: row 0 rests on the floor, gravity points to lower
+indices.  The remaining axes are horizontal (one in 2D, two in 3D).  Every
+cell is a square (cube) of ``CELL_MM`` = 3.5 mm, the diameter of one rice
+grain (paper Section 5: 22.9 mm^3 per grain gives r = 1.76 mm).
+
+Occupancy is a boolean array of shape ``(nz, nx)`` (2D) or ``(nz, nx, ny)``
+(3D).  Outside the domain is treated as solid: grains can neither leave nor
+enter through the boundary, so mass stays exact.  The floor is the domain's
+bottom face.
+
+Neighbour reads are written over named offsets so the engine never assumes a
+dimension: ``neighbour(x, (dz, dx), fill)`` returns the array whose value at
+cell ``c`` is ``x[c + offset]``.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+CELL_MM = 3.5
+"""Edge length of one cell in millimetres (one grain, paper Section 5)."""
+
+Offset = tuple[int, ...]
+
+
+def mm_to_cells(mm: float) -> float:
+    """Length in mm -> length in cells (float)."""
+    return mm / CELL_MM
+
+
+def cells_to_mm(cells):
+    """Length in cells -> length in mm (works on scalars and arrays)."""
+    return cells * CELL_MM
+
+
+def neighbour(x: jnp.ndarray, offset: Sequence[int], fill) -> jnp.ndarray:
+    """Read every cell's neighbour at ``offset``.
+
+    Args:
+      x: array of shape ``(nz, nx[, ny])``.
+      offset: integer offset per axis, e.g. ``(-1, 0)`` is the cell below.
+      fill: value for neighbours that lie outside the domain (``True`` for
+        "blocked", ``False`` for "no grain").
+
+    Returns:
+      Array ``y`` of the same shape with ``y[c] = x[c + offset]``, or
+      ``fill`` where ``c + offset`` is outside the domain.
+    """
+    if len(offset) != x.ndim:
+        raise ValueError(f"offset {tuple(offset)} does not match a {x.ndim}-D lattice")
+    if not any(offset):
+        return x
+    fill = jnp.asarray(fill, x.dtype)
+    # Pad by |o| on the side we read from, then slice back to the shape.
+    config = [(max(-o, 0), max(o, 0), 0) for o in offset]
+    padded = lax.pad(x, fill, config)
+    starts = [max(o, 0) for o in offset]
+    return padded[tuple(slice(s, s + n) for s, n in zip(starts, x.shape))]
+
+
+def side_edge_mask(shape: Sequence[int]) -> np.ndarray:
+    """Cells on the domain's side faces (first/last index of each horizontal axis).
+
+    A grain in one of these cells has reached the edge of the simulated
+    floor: the domain was too small to hold the run-out, and the result is
+    flagged (``edge_hit``) instead of silently clipped.
+    """
+    mask = np.zeros(shape, bool)
+    for axis in range(1, len(shape)):
+        idx = [slice(None)] * len(shape)
+        idx[axis] = 0
+        mask[tuple(idx)] = True
+        idx[axis] = shape[axis] - 1
+        mask[tuple(idx)] = True
+    return mask
+
+
+def row_index(shape: Sequence[int]) -> np.ndarray:
+    """Array of the vertical index (cells above the floor) of every cell."""
+    return np.broadcast_to(
+        np.arange(shape[0]).reshape((-1,) + (1,) * (len(shape) - 1)), shape
+    )

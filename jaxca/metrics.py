@@ -1,0 +1,108 @@
+"""Crest metrics (paper Table 5: width and height of the crest).
+
+Definitions, for a 2D lattice ``occ`` of shape ``(..., nz, nx)`` (leading
+batch axes allowed), axis ``-2`` counting rows up from the floor:
+
+* **column height** ``h[x]``: the number of rows from the floor to the top
+  of the highest grain in column ``x`` (0 for an empty column), i.e.
+  ``1 + max{z : occ[z, x]}``.  :func:`column_heights` is the profile.
+* **crest height** = ``max_x h[x]``, the tallest column, times 3.5 mm.
+* **crest width** = horizontal extent of the grains touching the floor
+  (row 0): ``x_max - x_min + 1`` over occupied floor cells, times 3.5 mm;
+  0 when nothing touches the floor.  Gaps inside the footprint count as width.
+
+Ensemble statistics are mean, standard deviation (ddof = 1) and standard
+error of the mean ``std / sqrt(B)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from jaxca.lattice import CELL_MM
+
+
+def column_heights(occ) -> np.ndarray:
+    """Profile: height (cells) of the top grain of every column, ``(..., nx)``."""
+    occ = np.asarray(occ, bool)
+    z = np.arange(1, occ.shape[-2] + 1).reshape(-1, 1)
+    return np.max(np.where(occ, z, 0), axis=-2)
+
+
+def crest_height_cells(occ) -> np.ndarray:
+    """Tallest column, in cells, ``(...)``."""
+    return column_heights(occ).max(axis=-1)
+
+
+def crest_width_cells(occ) -> np.ndarray:
+    """Extent of the floor footprint (row 0), in cells, ``(...)``."""
+    foot = np.asarray(occ, bool)[..., 0, :]
+    nx = foot.shape[-1]
+    idx = np.arange(nx)
+    lo = np.min(np.where(foot, idx, nx), axis=-1)
+    hi = np.max(np.where(foot, idx, -1), axis=-1)
+    return np.where(hi >= lo, hi - lo + 1, 0)
+
+
+def crop(occ, region):
+    """Restrict ``occ (..., nz, nx)`` to ``region = ((z0, z1), (x0, x1))``."""
+    (z0, z1), (x0, x1) = region
+    return np.asarray(occ)[..., z0:z1, x0:x1]
+
+
+def summary(values) -> dict:
+    """``{"mean", "std", "sem", "n"}`` of a 1-D sample (std with ddof = 1)."""
+    v = np.asarray(values, dtype=float).ravel()
+    n = v.size
+    if n == 0:
+        raise ValueError("summary of an empty sample")
+    std = float(v.std(ddof=1)) if n > 1 else 0.0
+    return {"mean": float(v.mean()), "std": std, "sem": float(std / np.sqrt(n)), "n": int(n)}
+
+
+def crest(occ, region=None) -> dict:
+    """Crest width and height in mm of one lattice or an ensemble ``(B, nz, nx)``.
+
+    Returns ``{"width_mm": summary, "height_mm": summary}`` (see :func:`summary`).
+    """
+    occ = np.asarray(occ, bool)
+    if region is not None:
+        occ = crop(occ, region)
+    if occ.ndim == 2:
+        occ = occ[None]
+    return {
+        "width_mm": summary(crest_width_cells(occ) * CELL_MM),
+        "height_mm": summary(crest_height_cells(occ) * CELL_MM),
+    }
+
+
+def relief_cells(occ) -> np.ndarray:
+    """Peak height minus mean column height (cells), ``(...)``.
+
+    The hourglass metric for Figs. 2 and 3: a crest has a large relief, a
+    flat layer a relief near 0.  Columns are those of the lattice given, so
+    crop to the chamber first (:func:`crop`).
+    """
+    h = column_heights(occ)
+    return h.max(axis=-1) - h.mean(axis=-1)
+
+
+def flank_angle_deg(occ) -> np.ndarray:
+    """Mean flank angle (degrees) of the deposit, ``(...)``.
+
+    Fits ``h = a - b |x - x_c|`` by least squares over the columns holding
+    grains, where ``x_c`` is the height-weighted centre, and returns
+    ``atan(b)``.  A 45-degree heap gives about 45; a flat layer about 0.
+    """
+    h = column_heights(occ).astype(float)
+    x = np.arange(h.shape[-1], dtype=float)
+    w = h.sum(axis=-1, keepdims=True)
+    xc = np.sum(h * x, axis=-1, keepdims=True) / np.where(w > 0, w, 1)
+    d = np.abs(x - xc)
+    m = h > 0
+    cnt = np.maximum(m.sum(-1, keepdims=True), 1)
+    dm = np.sum(np.where(m, d, 0), -1, keepdims=True) / cnt
+    hm = np.sum(np.where(m, h, 0), -1, keepdims=True) / cnt
+    cov = np.sum(np.where(m, (d - dm) * (h - hm), 0), -1)
+    var = np.sum(np.where(m, (d - dm) ** 2, 0), -1)
+    b = -cov / np.where(var > 0, var, 1)
+    return np.degrees(np.arctan(np.where(var > 0, b, 0.0)))

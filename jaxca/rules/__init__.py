@@ -1,0 +1,33 @@
+"""The paper's local rules.  One module per rule.
+
+A rule maps a grain's neighbourhood to a proposed move.  It never moves a
+grain itself: the engine (:mod:`jaxca.engine`) collects every proposal,
+lets each vacant cell accept at most one, and commits the winners.
+
+Every rule exposes
+
+* ``name``: the CLI name;
+* ``moves``: the move offsets; a grain's proposal ``k`` (1-based) means
+  "move by ``moves[k-1]``", 0 means "stay";
+* ``ranks``: the acceptance priority class of each move at its target
+  (0 is served first; ties inside a class are broken at random);
+* ``propose(occ, blocked_at, coin) -> int8 array``;
+* ``runout_bound(height)``: the furthest a grain starting ``height`` rows
+  above the floor can travel sideways, or ``None`` if unbounded.
+"""
+from jaxca.rules.base import GravityRule
+from jaxca.rules.moore import MOORE
+from jaxca.rules.neumann import NEUMANN
+
+RULES = {r.name: r for r in (NEUMANN, MOORE)}
+
+
+def get_rule(name: str) -> GravityRule:
+    """Look a rule up by its CLI name; raises ``ValueError`` for unknown names."""
+    try:
+        return RULES[name]
+    except KeyError:
+        raise ValueError(f"unknown rule {name!r}; choose from {sorted(RULES)}") from None
+
+
+__all__ = ["GravityRule", "MOORE", "NEUMANN", "RULES", "get_rule"]

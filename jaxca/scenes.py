@@ -1,0 +1,239 @@
+"""Scenes: static geometry and initial grains (paper Figs. 2, 3 and 9).
+
+A :class:`Scene` is static configuration: the lattice shape, the fixed solid
+cells, the initial grains, and optionally a *pipe* of solid cells that is
+lifted away during the run.  Scenes are hashable by value, so a jitted
+simulator is compiled once per scene and rule.
+
+Coordinates follow :mod:`jaxca.lattice`: axis 0 counts rows up from the
+floor, axis 1 counts columns.  Sizes are given in cells (3.5 mm); use
+:func:`jaxca.lattice.mm_to_cells` to convert.
+
+Scenes:
+
+* :func:`cylinder` -- the pipe-lift collapse of Fig. 9: a block of
+  ``width x height`` grains on an open floor.  By default the pipe is gone
+  at t = 0 (no solid cells at all, nothing about walls is compiled).  With
+  ``lift_speed=v`` the pipe's two wall columns vanish from the bottom up at
+  ``v`` rows per step: at step ``t`` wall cells in rows ``>= v t`` remain.
+* :func:`hourglass` -- Figs. 2 and 3: an upper box over a 45-degree funnel
+  with a neck, emptying onto the floor of a closed lower chamber.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+
+def _freeze(a: Optional[np.ndarray]) -> Optional[np.ndarray]:
+    if a is None:
+        return None
+    a = np.array(a, dtype=bool)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Static scene configuration.
+
+    Attributes:
+      name: scene name (``"cylinder"``, ``"hourglass"``, ...).
+      init: bool ``(nz, nx)``, the grains at t = 0.
+      solid: bool ``(nz, nx)``, cells no grain may enter, for the whole run.
+      pipe: bool ``(nz, nx)`` or ``None``; removable solid cells (the lifted
+        pipe).  ``None`` means no lift schedule is compiled.
+      lift_speed: default rows per step at which the pipe vanishes.
+      region: ``((z0, z1), (x0, x1))`` cells in which crest metrics are taken
+        (the lower chamber of the hourglass; everything for the cylinder).
+    """
+
+    name: str
+    init: np.ndarray
+    solid: np.ndarray
+    pipe: Optional[np.ndarray] = None
+    lift_speed: Optional[float] = None
+    region: Optional[tuple[tuple[int, int], tuple[int, int]]] = None
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "init", _freeze(self.init))
+        object.__setattr__(self, "solid", _freeze(self.solid))
+        object.__setattr__(self, "pipe", _freeze(self.pipe))
+        if self.init.shape != self.solid.shape:
+            raise ValueError(f"init {self.init.shape} and solid {self.solid.shape} differ in shape")
+        if self.pipe is not None and self.pipe.shape != self.init.shape:
+            raise ValueError("pipe mask does not match the lattice shape")
+        if np.any(self.init & self.solid):
+            raise ValueError("initial grains overlap solid cells")
+        if self.pipe is not None and np.any(self.init & self.pipe):
+            raise ValueError("initial grains overlap the pipe")
+        if self.region is None:
+            object.__setattr__(self, "region", ((0, self.shape[0]), (0, self.shape[1])))
+        if self.pipe is not None:
+            if self.lift_speed is None:
+                raise ValueError("a scene with a pipe needs a lift_speed")
+            check_lift_speed(self.lift_speed)
+
+    # Hash and compare by value so that equal scenes share one compilation.
+    def _key(self):
+        pipe = None if self.pipe is None else self.pipe.tobytes()
+        return (self.name, self.shape, self.init.tobytes(), self.solid.tobytes(), pipe, self.region)
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, Scene) and self._key() == other._key()
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.init.shape
+
+    @property
+    def ndim(self) -> int:
+        return self.init.ndim
+
+    @property
+    def n_grains(self) -> int:
+        return int(self.init.sum())
+
+    @property
+    def has_solid(self) -> bool:
+        """Whether any cell is solid at some time (walls, funnel or pipe)."""
+        return bool(self.solid.any()) or self.pipe is not None
+
+    @property
+    def pipe_top(self) -> int:
+        """Rows the lift must clear before the pipe is gone (0 without a pipe)."""
+        if self.pipe is None or not self.pipe.any():
+            return 0
+        return int(np.nonzero(self.pipe.any(axis=tuple(range(1, self.ndim))))[0].max()) + 1
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """Traced parameters this scene reads."""
+        return ("lift_speed",) if self.pipe is not None else ()
+
+    def default_params(self) -> dict:
+        return {"lift_speed": float(self.lift_speed)} if self.pipe is not None else {}
+
+
+def check_lift_speed(v) -> None:
+    """Raise ``ValueError`` unless ``v`` (rows per step) is finite and > 0."""
+    v = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(v)) or np.any(v <= 0):
+        raise ValueError(f"lift_speed must be finite and > 0 rows per step, got {v}")
+
+
+def _positive_int(name, value, minimum=1):
+    if isinstance(value, bool) or int(value) != value or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def cylinder(
+    width: int = 21,
+    height: int = 14,
+    *,
+    margin: Optional[int] = None,
+    domain_width: Optional[int] = None,
+    lift_speed: Optional[float] = None,
+) -> Scene:
+    """The pipe-lift collapse of Fig. 9 (vertical section through the pipe axis).
+
+    Args:
+      width: block width in cells (21 = 71.5 mm / 3.5 mm).
+      height: block height in cells (14 = 50 mm / 3.5 mm).
+      margin: free floor on each side of the block, in cells.  The default,
+        ``height``, is the Moore rule's run-out bound (``height - 1``) plus
+        one guard column, so a Moore run cannot reach the domain edge.
+      domain_width: total columns; overrides ``margin`` (block centred).
+      lift_speed: ``None`` (default) removes the pipe at t = 0.  A number
+        ``v > 0`` keeps the pipe walls and lifts them at ``v`` rows per step.
+
+    Returns:
+      A :class:`Scene` of shape ``(height, domain_width)``.
+    """
+    width = _positive_int("width", width)
+    height = _positive_int("height", height)
+    if domain_width is None:
+        margin = height if margin is None else _positive_int("margin", margin, 0)
+        domain_width = width + 2 * margin
+    domain_width = _positive_int("domain_width", domain_width)
+    min_width = width + (4 if lift_speed is not None else 2)
+    if domain_width < min_width:
+        raise ValueError(
+            f"block of {width} cells does not fit a domain of {domain_width} columns"
+            f" (needs at least {min_width}: a free column each side"
+            + (" plus the pipe walls)" if lift_speed is not None else ")")
+        )
+    x0 = (domain_width - width) // 2
+    init = np.zeros((height, domain_width), bool)
+    init[:, x0 : x0 + width] = True
+    solid = np.zeros_like(init)
+    pipe = None
+    if lift_speed is not None:
+        check_lift_speed(lift_speed)
+        pipe = np.zeros_like(init)
+        pipe[:, x0 - 1] = True
+        pipe[:, x0 + width] = True
+    return Scene(
+        "cylinder", init, solid, pipe=pipe,
+        lift_speed=None if lift_speed is None else float(lift_speed),
+        info={"block": (width, height), "block_x0": x0},
+    )
+
+
+def hourglass(
+    neck: int = 3,
+    funnel_rows: int = 10,
+    fill_rows: int = 8,
+    chamber_rows: int = 22,
+    chamber_width: int = 45,
+) -> Scene:
+    """The hourglass of Figs. 2 and 3.
+
+    Layout, bottom to top, inside solid side walls:
+
+    * lower chamber: ``chamber_rows`` empty rows, ``chamber_width`` columns;
+    * funnel: ``funnel_rows`` rows of a 45-degree V, open ``neck`` cells at
+      its bottom and ``neck + 2 (funnel_rows - 1)`` at its top, full of grains;
+    * upper box: ``fill_rows`` rows as wide as the funnel top, full of grains.
+
+    Crest metrics are taken in the lower chamber (``Scene.region``).
+    """
+    neck = _positive_int("neck", neck)
+    funnel_rows = _positive_int("funnel_rows", funnel_rows)
+    fill_rows = _positive_int("fill_rows", fill_rows, 0)
+    chamber_rows = _positive_int("chamber_rows", chamber_rows, 2)
+    top_width = neck + 2 * (funnel_rows - 1)
+    chamber_width = _positive_int("chamber_width", chamber_width)
+    if chamber_width < top_width or neck % 2 == 0 or chamber_width % 2 == 0:
+        raise ValueError(
+            f"neck ({neck}) and chamber_width ({chamber_width}) must be odd, and the"
+            f" chamber at least as wide as the funnel top ({top_width})"
+        )
+    nz = chamber_rows + funnel_rows + fill_rows
+    nx = chamber_width + 2
+    solid = np.ones((nz, nx), bool)
+    init = np.zeros((nz, nx), bool)
+    solid[:chamber_rows, 1:-1] = False
+    centre = nx // 2
+    half0 = (neck - 1) / 2
+    cols = np.arange(nx)
+    for j in range(funnel_rows + fill_rows):
+        half = half0 + min(j, funnel_rows - 1)
+        open_ = np.abs(cols - centre) <= half
+        solid[chamber_rows + j, open_] = False
+        init[chamber_rows + j, open_] = True
+    return Scene(
+        "hourglass", init, solid,
+        region=((0, chamber_rows), (1, nx - 1)),
+        info={"neck": neck, "chamber_rows": chamber_rows},
+    )
+
+
+SCENES = {"cylinder": cylinder, "hourglass": hourglass}
