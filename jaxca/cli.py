@@ -11,6 +11,8 @@ import numpy as np
 from jaxca import metrics, scenes
 from jaxca.engine import simulate
 from jaxca.rules import RULES, get_rule
+from jaxca.rules.friction import MEASURED_MU, check_mu
+from jaxca.tilt import onset_angle
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,8 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="run an ensemble of the exact CA and report the crest",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--scene", choices=sorted(scenes.SCENES), default="cylinder",
-                   help="cylinder: pipe-lift collapse (Fig. 9); hourglass: Figs. 2-3")
-    s.add_argument("--rule", choices=sorted(RULES), default="moore", help="Table 1 (neumann) or Table 2 (moore)")
+                   help="cylinder: pipe-lift collapse (Fig. 9); hourglass: Figs. 2-3;"
+                        " tilt: onset angle of sliding on a tilted plane (friction rule)")
+    s.add_argument("--rule", choices=sorted(RULES), default="moore",
+                   help="neumann (Table 1), moore (Table 2), friction (Section 4: Moore + H > mu N)")
     s.add_argument("--seeds", type=_pos_int, default=256, help="ensemble size")
     s.add_argument("--seed", type=_nonneg_int, default=0, help="base seed; member i uses fold_in(key(seed), i)")
     s.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells of 3.5 mm")
@@ -48,6 +52,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cylinder domain width in cells (default: block + 2 x height, the Moore run-out bound)")
     s.add_argument("--lift-speed", type=float, default=None,
                    help="cylinder pipe lift speed, rows per step (default: pipe removed at t = 0)")
+    s.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"],
+                   help="friction rule: grain-grain coefficient (Table 4)")
+    s.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"],
+                   help="friction rule: grain-floor coefficient (Table 4)")
+    s.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"],
+                   help="friction rule: grain-wall coefficient (not measured in the paper; used only where"
+                        " the scene has walls)")
+    s.add_argument("--tilt-substrate", choices=("floor", "grain"), default="floor",
+                   help="tilt scene: grains on the plane (mu_floor) or on glued grains (mu_grain)")
+    s.add_argument("--tilt-layers", type=_pos_int, default=1, help="tilt scene: layers of free grains")
     s.add_argument("--max-steps", type=_nonneg_int, default=2000, help="step cap")
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
@@ -57,17 +71,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _make_scene(args):
     if args.scene == "cylinder":
-        return scenes.cylinder(args.width_cells, args.height_cells, domain_width=args.domain_width_cells,
-                               lift_speed=args.lift_speed)
+        # The friction rule has no run-out bound; give it three block heights of floor each side.
+        margin = args.height_cells * (3 if args.rule == "friction" else 1)
+        return scenes.cylinder(args.width_cells, args.height_cells, margin=margin,
+                               domain_width=args.domain_width_cells, lift_speed=args.lift_speed)
     return scenes.hourglass()
 
 
+def _mu(args) -> dict:
+    mu = {"mu_grain": args.mu_grain, "mu_floor": args.mu_floor, "mu_wall": args.mu_wall}
+    for k, v in mu.items():
+        check_mu(k.replace("_", "-"), v)
+    return mu
+
+
+def run_tilt(args) -> dict:
+    if args.rule != "friction":
+        raise ValueError("the tilt scene measures friction: use --rule friction")
+    t0 = time.perf_counter()
+    out = onset_angle(get_rule("friction"), _mu(args), substrate=args.tilt_substrate, layers=args.tilt_layers)
+    return {"scene": "tilt", "rule": "friction", "substrate": args.tilt_substrate, "layers": args.tilt_layers,
+            "onset_angle_deg": out["onset_deg"], "atan_mu_deg": out["atan_mu_deg"], "mu": out["mu"],
+            "resolution_deg": out["resolution_deg"], "wall_s": time.perf_counter() - t0}
+
+
 def run_simulate(args) -> dict:
+    if args.scene == "tilt":
+        return run_tilt(args)
     scene = _make_scene(args)
     rule = get_rule(args.rule)
+    params = _mu(args) if rule.name == "friction" else None
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
-                   progress=not args.quiet)
+                   params=params, progress=not args.quiet)
     wall = time.perf_counter() - t0
     region = metrics.crop(res.occ, scene.region)
     out = {
@@ -100,6 +136,10 @@ def run_simulate(args) -> dict:
 
 
 def _text(out: dict) -> str:
+    if out["scene"] == "tilt":
+        onset = "none below 80 deg" if out["onset_angle_deg"] is None else f"{out['onset_angle_deg']:.2f} deg"
+        return (f"tilt test ({out['substrate']}, {out['layers']} layer(s)): onset of sliding {onset},"
+                f" atan(mu = {out['mu']:g}) = {out['atan_mu_deg']:.2f} deg (grid {out['resolution_deg']} deg)")
     w, h = out["width_mm"], out["height_mm"]
     lines = [
         f"{out['scene']} / {out['rule']}: {out['seeds']} seeds, {out['grains']} grains, lattice {out['shape_cells']}",

@@ -16,7 +16,7 @@ Each target takes at most one grain and each grain makes at most one move,
 so the grain count is exact.
 
 Randomness: step ``t`` of a run with key ``k`` draws
-``jax.random.bits(fold_in(k, t), (planes, *shape), uint32)`` (see
+one uint32 plane per cell from ``fold_in(fold_in(k, t), p)`` (see
 :func:`step_bits`), usually a single 32-bit word per cell.  The word is cut
 into fields by :func:`bit_layout`: first the grain's own coin
 (``rule.coin_bits`` wide), then one 15-bit acceptance priority for each move
@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.lattice import neighbour, row_index, side_edge_mask
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Context, GravityRule
 from jaxca.scenes import Scene, check_lift_speed
 
 
@@ -59,8 +59,14 @@ PRIO_BITS = 15
 
 
 def step_bits(key, t, shape, planes):
-    """The random bits of step ``t``: uint32 ``(planes, *shape)``."""
-    return jax.random.bits(jax.random.fold_in(key, t), (planes, *shape), jnp.uint32)
+    """The random bits of step ``t``: uint32 ``(planes, *shape)``.
+
+    Plane ``p`` is drawn from ``fold_in(fold_in(key, t), p)`` on its own, so
+    a rule with more planes sees the same first planes as one with fewer:
+    the friction rule and the Moore rule share their Moore bits.
+    """
+    k = jax.random.fold_in(key, t)
+    return jnp.stack([jax.random.bits(jax.random.fold_in(k, p), shape, jnp.uint32) for p in range(planes)])
 
 
 @functools.lru_cache(maxsize=None)
@@ -96,11 +102,10 @@ def bit_field(bits, spec):
     return word if shift + width == 32 else word & ((1 << width) - 1)
 
 
-def accept_commit(occ, choice, moves, ranks, prio):
-    """Steps 2 and 3 of the update for any dimension.
+def accept(choice, moves, ranks, prio):
+    """Step 2 of the update, for any dimension.
 
     Args:
-      occ: bool ``shape``, grains before the step.
       choice: int8 ``shape``, proposals (0 stay, m = ``moves[m-1]``).
       moves: static tuple of offsets.
       ranks: static tuple, acceptance class per move (0 served first).
@@ -108,7 +113,8 @@ def accept_commit(occ, choice, moves, ranks, prio):
         ``None`` for a move alone in its rank class.
 
     Returns:
-      bool ``shape``, grains after the step.
+      list over moves of bool ``shape`` masks: the *sources* whose proposal
+      was accepted.
     """
     # incoming[m][c]: the grain at c - moves[m] proposes to move into c.
     incoming = [neighbour(choice == m + 1, tuple(-o for o in d), False) for m, d in enumerate(moves)]
@@ -121,13 +127,28 @@ def accept_commit(occ, choice, moves, ranks, prio):
         [jnp.where(e, prio[m], jnp.uint32(0)) for m, e in enumerate(eligible) if prio[m] is not None],
         jnp.uint32(0),
     )
-    taken = jnp.zeros_like(occ)
-    leaving = jnp.zeros_like(occ)
+    taken = jnp.zeros_like(choice, dtype=bool)
+    accepted = []
     for m, (d, e) in enumerate(zip(moves, eligible)):
         win = e & ~taken if prio[m] is None else e & (prio[m] == best_prio) & ~taken
         taken = taken | win
-        leaving = leaving | neighbour(win, d, False)
-    return (occ & ~leaving) | taken
+        accepted.append(neighbour(win, d, False))
+    return accepted
+
+
+def commit(occ, movers, moves):
+    """Step 3: every grain in ``movers[m]`` moves by ``moves[m]``.
+
+    ``movers`` are source masks (accepted proposers plus, for the friction
+    rule, the grains of a train that follow its accepted head).  Sources are
+    emptied first, then targets filled, so a train may move into cells that
+    its own members vacate.
+    """
+    leaving = functools.reduce(jnp.logical_or, movers)
+    arriving = functools.reduce(
+        jnp.logical_or, [neighbour(mv, tuple(-o for o in d), False) for mv, d in zip(movers, moves)]
+    )
+    return (occ & ~leaving) | arriving
 
 
 def _check_shape(scene: Scene, rule: GravityRule):
@@ -173,15 +194,18 @@ def make_step(scene: Scene, rule: GravityRule):
     _check_shape(scene, rule)
     solid_at = make_solid_fn(scene)
     planes, coin_spec, prio_spec = bit_layout(rule.coin_bits, rule.ranks)
+    glued = None if scene.glued is None else jnp.asarray(scene.glued)
 
     def step(state: State, key, params) -> State:
         occ, t = state
         bits = step_bits(key, t, occ.shape, planes)
         solid = solid_at(t, params)
         blocked = occ if solid is None else occ | solid
-        choice = rule.propose(occ, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec))
+        ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued)
+        choice, aux = rule.propose(ctx)
         prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
-        return State(accept_commit(occ, choice, rule.moves, rule.ranks, prio), t + 1)
+        movers = rule.followers(ctx, aux, accept(choice, rule.moves, rule.ranks, prio))
+        return State(commit(occ, movers, rule.moves), t + 1)
 
     return step
 

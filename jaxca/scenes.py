@@ -56,12 +56,17 @@ class Scene:
     pipe: Optional[np.ndarray] = None
     lift_speed: Optional[float] = None
     region: Optional[tuple[tuple[int, int], tuple[int, int]]] = None
+    glued: Optional[np.ndarray] = None
+    tilt: bool = False
     info: dict = field(default_factory=dict)
 
     def __post_init__(self):
         object.__setattr__(self, "init", _freeze(self.init))
         object.__setattr__(self, "solid", _freeze(self.solid))
         object.__setattr__(self, "pipe", _freeze(self.pipe))
+        object.__setattr__(self, "glued", _freeze(self.glued))
+        if self.glued is not None and np.any(self.glued & ~self.solid):
+            raise ValueError("glued cells must be solid")
         if self.init.shape != self.solid.shape:
             raise ValueError(f"init {self.init.shape} and solid {self.solid.shape} differ in shape")
         if self.pipe is not None and self.pipe.shape != self.init.shape:
@@ -80,7 +85,8 @@ class Scene:
     # Hash and compare by value so that equal scenes share one compilation.
     def _key(self):
         pipe = None if self.pipe is None else self.pipe.tobytes()
-        return (self.name, self.shape, self.init.tobytes(), self.solid.tobytes(), pipe, self.region)
+        glued = None if self.glued is None else self.glued.tobytes()
+        return (self.name, self.shape, self.init.tobytes(), self.solid.tobytes(), pipe, self.region, glued, self.tilt)
 
     def __hash__(self):
         return hash(self._key())
@@ -115,10 +121,13 @@ class Scene:
     @property
     def param_names(self) -> tuple[str, ...]:
         """Traced parameters this scene reads."""
-        return ("lift_speed",) if self.pipe is not None else ()
+        return (("lift_speed",) if self.pipe is not None else ()) + (("tilt_deg",) if self.tilt else ())
 
     def default_params(self) -> dict:
-        return {"lift_speed": float(self.lift_speed)} if self.pipe is not None else {}
+        out = {"lift_speed": float(self.lift_speed)} if self.pipe is not None else {}
+        if self.tilt:
+            out["tilt_deg"] = 0.0
+        return out
 
 
 def check_lift_speed(v) -> None:
@@ -236,4 +245,41 @@ def hourglass(
     )
 
 
-SCENES = {"cylinder": cylinder, "hourglass": hourglass}
+def tilt(length: int = 20, layers: int = 1, substrate: str = "floor", room: int = 4) -> Scene:
+    """The paper's friction measurement (Section 3.2, Photo 4): grains on a tilted plane.
+
+    The lattice stays level; the tilt angle theta is the traced scene
+    parameter ``tilt_deg`` and enters the force pass as the weight
+    components ``W_n = cos(theta)``, ``W_h = sin(theta)`` (downslope = +x).
+
+    Args:
+      length: grains per layer.
+      layers: layers of free grains; layer j is ``length - 2 j`` long, so
+        the block has 45-degree ends and is at rest under gravity alone.
+      substrate: ``"floor"`` (grains on the plane itself: mu_floor, like rice
+        on PPC paper) or ``"grain"`` (grains on a row of glued grains:
+        mu_grain, like the paper's plane with rice stuck on it).
+      room: free cells downslope of the layer.
+    """
+    length = _positive_int("length", length)
+    layers = _positive_int("layers", layers)
+    room = _positive_int("room", room)
+    if substrate not in ("floor", "grain"):
+        raise ValueError(f"substrate must be 'floor' or 'grain', got {substrate!r}")
+    base = 1 if substrate == "grain" else 0
+    if length < 2 * layers - 1:
+        raise ValueError(f"length {length} is too short for {layers} layers (needs >= {2 * layers - 1})")
+    nz, nx = base + layers, length + room + 1
+    init = np.zeros((nz, nx), bool)
+    for j in range(layers):  # 45-degree ends: the Moore rule leaves the block at rest
+        init[base + j, 1 + j : 1 + length - j] = True
+    solid = np.zeros_like(init)
+    glued = None
+    if base:
+        solid[0] = True
+        glued = solid.copy()
+    return Scene("tilt", init, solid, glued=glued, tilt=True,
+                 info={"substrate": substrate, "layers": layers, "length": length})
+
+
+SCENES = {"cylinder": cylinder, "hourglass": hourglass, "tilt": tilt}

@@ -15,7 +15,8 @@ def run_json(capsys, *argv):
 
 
 def test_simulate_json(capsys):
-    out = run_json(capsys, "--seeds", "8", "--width-cells", "9", "--height-cells", "6")
+    # A block at least 2 h - 1 wide keeps its centre column (Moore): height = h exactly.
+    out = run_json(capsys, "--seeds", "8", "--width-cells", "11", "--height-cells", "6")
     assert KEYS <= set(out)
     for k in ("width_mm", "height_mm"):
         assert set(out[k]) >= {"mean", "std", "sem"}

@@ -5,6 +5,7 @@ import pytest
 
 from jaxca.lattice import neighbour
 from jaxca.rules import MOORE, NEUMANN, get_rule
+from jaxca.rules.base import Context
 from jaxca.rules.moore import DOWN, DOWN_LEFT, DOWN_RIGHT
 from jaxca.rules.neumann import LEFT, RIGHT
 
@@ -25,7 +26,7 @@ def propose_centre(rule, pattern, heads):
     assert occ[2, 2]
     blocked = jnp.asarray(occ | solid)
     coin = jnp.full((5, 5), 1 if heads else 0, jnp.uint32)
-    choice = rule.propose(jnp.asarray(occ), lambda o: neighbour(blocked, o, True), coin)
+    choice, _ = rule.propose(Context(jnp.asarray(occ), None, lambda o: neighbour(blocked, o, True), coin, {}))
     return int(choice[2, 2])
 
 
@@ -59,7 +60,8 @@ def test_neumann_table1(heads):
 def test_domain_boundary_is_solid():
     occ = jnp.zeros((3, 3), bool).at[0, 1].set(True)  # a grain on the floor
     blocked = occ
-    choice = MOORE.propose(occ, lambda o: neighbour(blocked, o, True), jnp.zeros((3, 3), jnp.uint32))
+    ctx = Context(occ, None, lambda o: neighbour(blocked, o, True), jnp.zeros((3, 3), jnp.uint32), {})
+    choice, _ = MOORE.propose(ctx)
     assert int(choice[0, 1]) == 0  # the floor holds it
 
 

@@ -16,10 +16,11 @@ Every rule exposes
   above the floor can travel sideways, or ``None`` if unbounded.
 """
 from jaxca.rules.base import GravityRule
+from jaxca.rules.friction import FRICTION
 from jaxca.rules.moore import MOORE
 from jaxca.rules.neumann import NEUMANN
 
-RULES = {r.name: r for r in (NEUMANN, MOORE)}
+RULES = {r.name: r for r in (NEUMANN, MOORE, FRICTION)}
 
 
 def get_rule(name: str) -> GravityRule:
@@ -30,4 +31,4 @@ def get_rule(name: str) -> GravityRule:
         raise ValueError(f"unknown rule {name!r}; choose from {sorted(RULES)}") from None
 
 
-__all__ = ["GravityRule", "MOORE", "NEUMANN", "RULES", "get_rule"]
+__all__ = ["FRICTION", "GravityRule", "MOORE", "NEUMANN", "RULES", "get_rule"]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax.numpy as jnp
 
@@ -12,6 +12,29 @@ from jaxca.lattice import Offset
 BlockedAt = Callable[[Offset], jnp.ndarray]
 """``blocked_at(offset)`` -> bool array: is the neighbour at ``offset``
 occupied by a grain, solid, or outside the domain?"""
+
+
+class Context(NamedTuple):
+    """What a rule sees of one lattice at one step.
+
+    Attributes:
+      occ: bool ``shape``, grains.
+      solid: bool ``shape`` solid cells at this step, or ``None`` if the
+        scene has none (then nothing about walls is compiled).
+      blocked_at: neighbour reader, see :data:`BlockedAt`.
+      coin: uint32 ``shape``, ``coin_bits`` random bits per cell for the
+        grain's own choice.
+      params: dict of traced scalar parameters.
+      glued: bool ``shape`` solid cells that are glued grains (friction
+        with mu_grain), or ``None``.
+    """
+
+    occ: jnp.ndarray
+    solid: Optional[jnp.ndarray]
+    blocked_at: BlockedAt
+    coin: jnp.ndarray
+    params: dict
+    glued: Optional[jnp.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -34,15 +57,22 @@ class GravityRule(abc.ABC):
         return ()
 
     @abc.abstractmethod
-    def propose(self, occ: jnp.ndarray, blocked_at: BlockedAt, coin: jnp.ndarray) -> jnp.ndarray:
-        """Return each cell's proposal: int8, 0 = stay, k = ``moves[k-1]``.
+    def propose(self, ctx: Context):
+        """Return ``(choice, aux)``: int8 ``shape`` proposals (0 = stay,
+        k = ``moves[k-1]``) and anything :meth:`followers` needs."""
+
+    def followers(self, ctx: Context, aux, accepted):
+        """Grains that move because another grain's proposal was accepted.
 
         Args:
-          occ: bool ``(nz, nx)``, grains.
-          blocked_at: neighbour reader, see :data:`BlockedAt`.
-          coin: uint32 ``(nz, nx)``, ``coin_bits`` random bits per cell for the
-            grain's own choice.
+          accepted: list over moves of bool source masks (see
+            :func:`jaxca.engine.accept`).
+
+        Returns:
+          The list of source masks of every grain that moves, per move.
+          Gravity rules move only accepted proposers.
         """
+        return accepted
 
     def runout_bound(self, height: int) -> Optional[int]:
         """Largest sideways travel (cells) of a grain starting ``height`` rows up."""

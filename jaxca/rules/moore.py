@@ -71,8 +71,8 @@ def moore_choice(occ, blocked_at, coin):
 class MooreRule(GravityRule):
     """Table 2, Moore's neighbourhood, 2D."""
 
-    def propose(self, occ, blocked_at, coin):
-        return moore_choice(occ, blocked_at, coin)
+    def propose(self, ctx):
+        return moore_choice(ctx.occ, ctx.blocked_at, ctx.coin), None
 
     def runout_bound(self, height):
         return max(height - 1, 0)

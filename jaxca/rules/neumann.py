@@ -51,8 +51,8 @@ def neumann_choice(occ, blocked_at, coin):
 class NeumannRule(GravityRule):
     """Table 1, von Neumann's neighbourhood, 2D."""
 
-    def propose(self, occ, blocked_at, coin):
-        return neumann_choice(occ, blocked_at, coin)
+    def propose(self, ctx):
+        return neumann_choice(ctx.occ, ctx.blocked_at, ctx.coin), None
 
 
 NEUMANN = NeumannRule(name="neumann", moves=((-1, 0), (0, -1), (0, 1)), ranks=(0, 1, 1))

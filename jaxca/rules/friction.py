@@ -1,0 +1,158 @@
+"""Section 4 of the paper: the friction rule (Moore gravity + H > F = mu N).
+
+Every step, on the old state:
+
+1. **Gravity first.**  Every grain the Moore rule (Table 2) moves proposes
+   that move, unchanged.  The paper's "lower vacant cell" is this move: a
+   grain with a vacant cell below or diagonally below goes there.
+2. **Forces.**  For the grains the Moore rule leaves at rest,
+   :func:`jaxca.forces.force_pass` computes N, H and the carries c_R, c_L.
+3. **Slides ("next vacant cell").**  A maximal run of resting grains along a
+   row whose carry towards +x is positive, and whose last grain has a vacant
+   cell next to it, is a *train*: the horizontal force exceeds the friction
+   of every grain in it (Eq. 1 summed along the chain).  Its head proposes
+   the sideways move into that vacant cell; mirror for -x.  A grain that
+   belongs to a rightward and a leftward train at once is squeezed, and both
+   trains are cancelled.
+4. **Accept** as usual: a grain from above first (rank 0), then diagonal
+   movers (rank 1), then slides (rank 2), random tie-breaks inside a rank.
+5. **Trains move as one body.**  If the head's slide is accepted, every grain
+   of its train moves one cell the same way; if not, none does.  Mass stays
+   exact: the tail cell empties and the head's target fills.
+
+Move indices: 1 down, 2 lower left, 3 lower right (Table 2), 4 slide +x,
+5 slide -x.  With mu -> infinity no train ever forms and the rule is the
+Moore rule, bit for bit (the Moore rule's random bits come first in the
+layout, see :func:`jaxca.engine.bit_layout`).
+
+Traced parameters: ``mu_grain`` (grain on grain), ``mu_floor`` (grain on the
+floor or another solid below it), ``mu_wall`` (grain pressed against a solid
+side cell; only used where the scene has solid cells).  A scene parameter
+``tilt_deg`` (the tilt-test scene) turns the weight into
+``(cos theta, sin theta)`` components.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxca.forces import PUSH_K, force_pass
+from jaxca.rules.base import GravityRule
+from jaxca.rules.moore import moore_choice
+
+SLIDE_RIGHT, SLIDE_LEFT = 4, 5
+
+MEASURED_MU = {"mu_grain": 0.9, "mu_floor": 0.43, "mu_wall": 0.43}
+"""Defaults: Table 4 (grain-grain 0.9, grain-floor 0.43).  The paper gives no
+grain-wall value; the floor value is used for the wall."""
+
+
+def check_mu(name, value):
+    """Raise ``ValueError`` unless every value is finite and >= 0."""
+    v = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {value}")
+
+
+def _trains(member, head):
+    """For each cell, the index of the head its train ends at, along +x.
+
+    ``member`` marks grains with positive carry; a train is a maximal run of
+    members whose last cell is a ``head``.  Returns ``(end, valid)``: the
+    first index >= x that is a head or a non-member, and whether that index
+    is a head (so x belongs to a train).
+    """
+    nx = member.shape[-1]
+    idx = jnp.arange(nx)
+    stop = ~member | head
+    end = jax.lax.cummin(jnp.where(stop, idx, nx - 1), axis=member.ndim - 1, reverse=True)
+    valid = member & jnp.take_along_axis(head, end, axis=-1)
+    return end, valid
+
+
+@dataclass(frozen=True)
+class FrictionRule(GravityRule):
+    """Moore gravity plus the horizontal-force / friction rule of Section 4.
+
+    Attributes:
+      push_k: half-grain geometry constant k (static), see
+        :mod:`jaxca.forces`.
+    """
+
+    push_k: float = PUSH_K
+
+    @property
+    def param_names(self):
+        return ("mu_grain", "mu_floor", "mu_wall")
+
+    def default_params(self):
+        return dict(MEASURED_MU)
+
+    def check_param(self, name, value):
+        check_mu(name, value)
+
+    def forces(self, ctx):
+        p = ctx.params
+        weight = (1.0, 0.0)
+        if "tilt_deg" in p:
+            th = jnp.deg2rad(p["tilt_deg"])
+            weight = (jnp.cos(th), jnp.sin(th))
+        return force_pass(
+            ctx.occ, ctx.solid, p["mu_grain"], p["mu_floor"],
+            p["mu_wall"] if ctx.solid is not None else None,
+            weight=weight, glued=ctx.glued, k=self.push_k,
+        )
+
+    def propose(self, ctx):
+        occ = ctx.occ
+        gravity = moore_choice(occ, ctx.blocked_at, ctx.coin)
+        f = self.forces(ctx)
+        vacant_right = ~ctx.blocked_at((0, 1))
+        vacant_left = ~ctx.blocked_at((0, -1))
+        # The pushed chain: resting grains pushed towards +x (or carrying a
+        # rightward excess), contiguous up to a head with excess left over.
+        mem_r = f.at_rest & ((f.carry_right > 0) | (f.push > 0))
+        mem_l = f.at_rest & ((f.carry_left > 0) | (f.push < 0))
+        squeezed = mem_r & mem_l
+        end_r, in_r = _trains(mem_r, mem_r & vacant_right & (f.carry_right > 0))
+        # Leftward trains: the same along a flipped row.
+        end_l, in_l = _trains(mem_l[:, ::-1], (mem_l & vacant_left & (f.carry_left > 0))[:, ::-1])
+        # A train with a squeezed grain is cancelled: count squeezed grains per train.
+        ok_r = _no_squeezed(in_r, end_r, squeezed)
+        ok_l = _no_squeezed(in_l, end_l, squeezed[:, ::-1])
+        head_r = in_r & (end_r == jnp.arange(occ.shape[1])) & ok_r
+        head_l = (in_l & (end_l == jnp.arange(occ.shape[1])) & ok_l)[:, ::-1]
+        choice = jnp.where(gravity > 0, gravity, jnp.where(head_r, SLIDE_RIGHT, jnp.where(head_l, SLIDE_LEFT, 0)))
+        aux = (in_r & ok_r, end_r, (in_l & ok_l), end_l)
+        return choice.astype(jnp.int8), aux
+
+    def followers(self, ctx, aux, accepted):
+        in_r, end_r, in_l, end_l = aux
+        go_r = in_r & jnp.take_along_axis(accepted[SLIDE_RIGHT - 1], end_r, axis=-1)
+        acc_l = accepted[SLIDE_LEFT - 1][:, ::-1]
+        go_l = (in_l & jnp.take_along_axis(acc_l, end_l, axis=-1))[:, ::-1]
+        out = list(accepted)
+        out[SLIDE_RIGHT - 1] = go_r
+        out[SLIDE_LEFT - 1] = go_l
+        return out
+
+
+def _no_squeezed(in_train, end, squeezed):
+    """Per cell: does the train it belongs to contain no squeezed grain?"""
+    nx = in_train.shape[-1]
+    # Squeezed grains of a train, summed at its head (the train's cells are
+    # contiguous and end at ``end``): scatter-add then read back.
+    counts = jnp.zeros(in_train.shape, jnp.int32)
+    rows = jnp.arange(in_train.shape[0])[:, None]
+    counts = counts.at[rows, jnp.where(in_train, end, nx - 1)].add((squeezed & in_train).astype(jnp.int32))
+    return jnp.take_along_axis(counts, end, axis=-1) == 0
+
+
+FRICTION = FrictionRule(
+    name="friction",
+    moves=((-1, 0), (-1, -1), (-1, 1), (0, 1), (0, -1)),
+    ranks=(0, 1, 1, 2, 2),
+)

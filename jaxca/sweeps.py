@@ -1,0 +1,88 @@
+"""Parameter sweeps: crest width and height against one traced parameter.
+
+A sweep is one ensemble: ``len(values) x seeds`` members, each value with the
+same ``seeds`` keys (common random numbers), all in one compiled run, since
+the swept parameter is traced.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxca import metrics
+from jaxca.engine import ensemble_keys, simulate
+from jaxca.lattice import CELL_MM
+
+
+def sweep(scene, rule, name, values, *, seeds=64, seed=0, fixed=None, max_steps=3000, progress=False) -> dict:
+    """Run ``rule`` on ``scene`` for every value of parameter ``name``.
+
+    Returns a dict with ``param``, ``values`` and, per value, ``width_mm`` and
+    ``height_mm`` (``mean``, ``sem`` lists), ``edge_hit_fraction``,
+    ``settled_fraction``; plus ``steps`` and ``wall_s``.
+    """
+    values = np.asarray(values, np.float32).ravel()
+    if values.size == 0:
+        raise ValueError("a sweep needs at least one value")
+    keys = jnp.tile(ensemble_keys(seed, seeds), values.size)
+    params = dict(fixed or {})
+    params[name] = np.repeat(values, seeds)
+    res = simulate(scene, rule, keys=keys, params=params, max_steps=max_steps, progress=progress)
+    occ = metrics.crop(res.occ, scene.region)
+    w = metrics.crest_width_cells(occ).reshape(values.size, seeds) * CELL_MM
+    h = metrics.crest_height_cells(occ).reshape(values.size, seeds) * CELL_MM
+    sem = lambda a: (a.std(axis=1, ddof=1) / np.sqrt(seeds)).tolist() if seeds > 1 else [0.0] * values.size
+    return {
+        "param": name,
+        "values": values.tolist(),
+        "seeds": seeds,
+        "width_mm": {"mean": w.mean(axis=1).tolist(), "sem": sem(w)},
+        "height_mm": {"mean": h.mean(axis=1).tolist(), "sem": sem(h)},
+        "edge_hit_fraction": res.edge_hit.reshape(values.size, seeds).mean(axis=1).tolist(),
+        "settled_fraction": res.settled.reshape(values.size, seeds).mean(axis=1).tolist(),
+        "steps": res.steps,
+        "wall_s": res.wall_s,
+    }
+
+
+def monotone_violations(means, sems, increasing: bool, z: float = 3.0) -> list:
+    """Indices i where consecutive means break monotonicity by more than z combined sem."""
+    m = np.asarray(means, float)
+    s = np.asarray(sems, float)
+    d = np.diff(m) if increasing else -np.diff(m)
+    tol = z * np.sqrt(s[1:] ** 2 + s[:-1] ** 2) + 1e-9
+    return [int(i) for i in np.nonzero(d < -tol)[0]]
+
+
+def plot_sweeps(results, path, reference=None, target=None):
+    """Width and height against each swept parameter (one column per sweep).
+
+    ``reference``: optional ``(label, width_mm, height_mm)`` drawn as dotted
+    lines (e.g. Sim I); ``target``: ``(width_mm, height_mm)`` dashed (e.g. the
+    experiment).
+    """
+    from jaxca.plotting import plt
+
+    fig, axes = plt.subplots(2, len(results), figsize=(4.8 * len(results), 6), squeeze=False,
+                             constrained_layout=True, sharey="row")
+    for j, r in enumerate(results):
+        x = np.asarray(r["values"])
+        for i, key in enumerate(("width_mm", "height_mm")):
+            ax = axes[i, j]
+            m, s = np.asarray(r[key]["mean"]), np.asarray(r[key]["sem"])
+            ax.errorbar(x, m, yerr=2 * s, fmt="o-", ms=4, capsize=2, label=f"CA, {r['seeds']} seeds (+-2 sem)")
+            edge = np.asarray(r["edge_hit_fraction"]) > 0
+            if edge.any():
+                ax.plot(x[edge], m[edge], "rx", ms=9, label="grains reached the domain edge")
+            if target is not None:
+                ax.axhline(target[i], color="k", ls="--", lw=1, label="experiment")
+            if reference is not None:
+                ax.axhline(reference[1 + i], color="gray", ls=":", lw=1, label=reference[0])
+            ax.set_xlabel(r["param"])
+            ax.set_ylabel(f"crest {key.split('_')[0]} (mm)")
+            ax.grid(alpha=0.3)
+        axes[0, j].set_title(f"sweep of {r['param']}")
+    axes[0, 0].legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

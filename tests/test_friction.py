@@ -1,0 +1,142 @@
+"""The friction rule of Section 4: limits, balance, symmetry, tilt test, inputs."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxca import engine, forces, metrics, scenes
+from jaxca.engine import ensemble_keys, simulate
+from jaxca.rules import FRICTION, MOORE
+from jaxca.tilt import onset_angle
+
+force_pass = jax.jit(forces.force_pass, static_argnames=("k",))
+
+HUGE = {"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6}
+MEASURED = {"mu_grain": 0.9, "mu_floor": 0.43}
+
+
+@pytest.fixture(scope="module")
+def moore_pile():
+    """A settled Moore pile (a static pile: every grain at rest)."""
+    res = simulate(scenes.cylinder(21, 14, margin=20), MOORE, seeds=4, seed=3)
+    assert res.all_settled
+    return res.occ
+
+
+def random_scene(rng, shape=(10, 14), fill=0.45, solid_frac=0.08):
+    init = rng.random(shape) < fill
+    solid = (rng.random(shape) < solid_frac) & ~init
+    return scenes.Scene("random", init, solid)
+
+
+def test_huge_mu_is_the_moore_rule_bit_for_bit(rng):
+    sc = scenes.cylinder(21, 14, margin=20)
+    keys = ensemble_keys(5, 16)
+    a = simulate(sc, MOORE, keys=keys)
+    b = simulate(sc, FRICTION, keys=keys, params=HUGE)
+    np.testing.assert_array_equal(a.occ, b.occ)
+    assert a.steps == b.steps
+    scene = random_scene(rng)  # with solids, so the wall term is compiled too
+    for trial in range(3):  # new grains each time, same compiled scene
+        init = (rng.random((4, *scene.shape)) < 0.45) & ~scene.solid
+        keys = ensemble_keys(trial, 4)
+        a = simulate(scene, MOORE, keys=keys, init=init, max_steps=30)
+        b = simulate(scene, FRICTION, keys=keys, init=init, params=HUGE, max_steps=30)
+        np.testing.assert_array_equal(a.occ, b.occ)
+
+
+def test_floor_reaction_balances_the_grains(moore_pile):
+    for occ in moore_pile:
+        f = force_pass(jnp.asarray(occ), None, 0.9, 0.43)
+        assert bool(f.at_rest[jnp.asarray(occ)].all())  # static pile
+        assert float(f.floor.sum()) == pytest.approx(occ.sum(), rel=1e-5)
+        assert float(f.absorbed) == 0 and float(f.wall) == 0
+        assert float(f.load[occ].min()) >= 1 - 1e-6  # every grain carries at least itself
+
+
+def test_load_balance_with_walls_and_solids():
+    h = scenes.hourglass()
+    res = simulate(h, MOORE, seeds=1)
+    occ = jnp.asarray(res.occ[0])
+    f = force_pass(occ, jnp.asarray(h.solid), 0.9, 0.43, 0.43)
+    total = float(f.floor.sum() + f.absorbed + f.wall)
+    assert total == pytest.approx(float(occ.sum()), rel=1e-5)
+
+
+def test_push_flips_sign_under_mirror(moore_pile, rng):
+    occs = list(moore_pile) + [rng.random((12, 20)) < 0.6 for _ in range(3)]
+    for occ in occs:
+        occ = jnp.asarray(occ)
+        f = force_pass(occ, None, 0.9, 0.43)
+        g = force_pass(occ[:, ::-1], None, 0.9, 0.43)
+        np.testing.assert_allclose(np.asarray(g.push), -np.asarray(f.push)[:, ::-1], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(g.load), np.asarray(f.load)[:, ::-1], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(g.carry_right), np.asarray(f.carry_left)[:, ::-1], atol=1e-5)
+
+
+def test_pushes_point_outward_on_a_pile(moore_pile):
+    occ = moore_pile[0]
+    f = force_pass(jnp.asarray(occ), None, 0.9, 0.43)
+    cols = np.nonzero(occ[0])[0]
+    centre = (cols[0] + cols[-1]) / 2
+    d = np.asarray(f.push)[0]
+    assert np.all(d[cols[cols > centre + 0.5]] > 0) and np.all(d[cols[cols < centre - 0.5]] < 0)
+
+
+@pytest.mark.parametrize("rule_params", [MEASURED, {"mu_grain": 0.3, "mu_floor": 0.1}, {"mu_grain": 0.0, "mu_floor": 0.0}])
+def test_friction_conserves_mass_every_step(rule_params, rng):
+    scene = random_scene(rng, (12, 18), fill=0.55)
+    step = jax.jit(engine.make_step(scene, FRICTION))
+    params = {"mu_wall": 0.43, **{k: jnp.float32(v) for k, v in rule_params.items()}}
+    state = engine.State(jnp.asarray(scene.init), jnp.int32(0))
+    key = jax.random.key(1)
+    for _ in range(30):
+        state = step(state, key, params)
+        assert int(state.occ.sum()) == scene.n_grains
+        assert not np.any(np.asarray(state.occ) & scene.solid)
+
+
+def test_frictionless_pile_runs_to_the_edge_and_is_flagged():
+    res = simulate(scenes.cylinder(9, 6, margin=8), FRICTION, seeds=2, params={"mu_grain": 0.0, "mu_floor": 0.0})
+    assert res.mass_conserved and res.edge_hit.all()
+
+
+def test_friction_widens_the_crest_at_measured_mu():
+    sc = scenes.cylinder(21, 14, margin=42)
+    a = metrics.crest(simulate(sc, MOORE, seeds=64).occ)
+    b = metrics.crest(simulate(sc, FRICTION, seeds=64, params=MEASURED).occ)
+    assert b["width_mm"]["mean"] > a["width_mm"]["mean"] + 3.5  # more than a cell wider
+    assert b["height_mm"]["mean"] <= a["height_mm"]["mean"]
+
+
+def test_changing_mu_does_not_recompile():
+    sc = scenes.cylinder(9, 6, margin=10)
+    run = engine._runner(sc, FRICTION)
+    simulate(sc, FRICTION, seeds=2, params=MEASURED)
+    n = run._cache_size()
+    simulate(sc, FRICTION, seeds=2, params={"mu_grain": 0.5, "mu_floor": 0.2, "mu_wall": 3.0})
+    simulate(sc, FRICTION, seeds=2, params={"mu_floor": np.array([0.1, 0.9])})
+    assert run._cache_size() == n == 1
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf")])
+@pytest.mark.parametrize("name", ["mu_grain", "mu_floor", "mu_wall"])
+def test_bad_mu_raises_value_error(name, bad):
+    with pytest.raises(ValueError, match=name):
+        simulate(scenes.cylinder(9, 6), FRICTION, seeds=1, params={name: bad})
+
+
+@pytest.mark.parametrize("mu", [0.43, 0.6, 0.9])
+@pytest.mark.parametrize("substrate", ["floor", "grain"])
+def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
+    params = {"mu_grain": 0.9, "mu_floor": 0.43, "mu_wall": 0.43}
+    params["mu_floor" if substrate == "floor" else "mu_grain"] = mu
+    out = onset_angle(FRICTION, params, substrate=substrate)
+    assert out["onset_deg"] is not None
+    assert abs(out["onset_deg"] - np.degrees(np.arctan(mu))) <= out["resolution_deg"] + 1e-4
+
+
+def test_tilt_onset_rises_with_mu_for_thick_layers():
+    onsets = [onset_angle(FRICTION, {"mu_grain": 0.9, "mu_floor": m, "mu_wall": 0.43}, layers=2)["onset_deg"]
+              for m in (0.43, 0.6, 0.9)]
+    assert onsets[0] < onsets[1] < onsets[2]
