@@ -66,7 +66,72 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+    w = sub.add_parser("sweep", help="friction rule on the cylinder: crest against mu (one compiled run per sweep)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    w.add_argument("--param", action="append", metavar="NAME=START:STOP:NUM", default=None,
+                   help="parameter to sweep, repeatable (default: mu_floor=0.1:1.2:12 and mu_grain=0.3:1.5:13)")
+    w.add_argument("--seeds", type=_pos_int, default=64, help="ensemble size per value")
+    w.add_argument("--seed", type=_nonneg_int, default=0, help="base seed (the same keys for every value)")
+    w.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="fixed mu_grain")
+    w.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="fixed mu_floor")
+    w.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"], help="fixed mu_wall")
+    w.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells")
+    w.add_argument("--height-cells", type=_pos_int, default=14, help="cylinder block height, cells")
+    w.add_argument("--max-steps", type=_nonneg_int, default=3000, help="step cap")
+    w.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of width and height against mu")
+    w.add_argument("--json", action="store_true", help="print one JSON object")
+    w.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
+
+
+def _parse_range(text):
+    try:
+        name, rng = text.split("=")
+        a, b, n = rng.split(":")
+        n = int(n)
+        if n < 1:
+            raise ValueError
+        return name.strip(), np.linspace(float(a), float(b), n)
+    except ValueError:
+        raise ValueError(f"--param must look like mu_floor=0.1:1.2:12, got {text!r}") from None
+
+
+def run_sweep(args) -> dict:
+    from jaxca.sweeps import plot_sweeps, sweep
+
+    specs = [_parse_range(t) for t in (args.param or ["mu_floor=0.1:1.2:12", "mu_grain=0.3:1.5:13"])]
+    fixed = _mu(args)
+    rule = get_rule("friction")
+    scene = scenes.cylinder(args.width_cells, args.height_cells, margin=3 * args.height_cells)
+    results = []
+    for name, values in specs:
+        if name not in rule.param_names:
+            raise ValueError(f"unknown parameter {name!r}; choose from {rule.param_names}")
+        check_mu(name, values)
+        if not args.quiet:
+            print(f"sweeping {name} over {len(values)} values x {args.seeds} seeds", file=sys.stderr)
+        results.append(sweep(scene, rule, name, values, seeds=args.seeds, seed=args.seed,
+                             fixed={k: v for k, v in fixed.items() if k != name}, max_steps=args.max_steps,
+                             progress=not args.quiet))
+    out = {"scene": "cylinder", "rule": "friction", "fixed": fixed, "sweeps": results}
+    if args.plot:
+        plot_sweeps(results, args.plot, measured={k: MEASURED_MU[k] for k in ("mu_grain", "mu_floor")})
+        out["plot"] = args.plot
+    return out
+
+
+def _sweep_text(out):
+    lines = []
+    for r in out["sweeps"]:
+        lines.append(f"{r['param']:>9}   width mm (sem)    height mm (sem)   edge")
+        for i, v in enumerate(r["values"]):
+            lines.append(f"{v:9.3f}  {r['width_mm']['mean'][i]:7.2f} ({r['width_mm']['sem'][i]:.2f})"
+                         f"   {r['height_mm']['mean'][i]:7.2f} ({r['height_mm']['sem'][i]:.2f})"
+                         f"   {'EDGE' if r['edge_hit_fraction'][i] > 0 else ''}")
+    if "plot" in out:
+        lines.append(f"plot written to {out['plot']}")
+    return "\n".join(lines)
 
 
 def _make_scene(args):
@@ -164,9 +229,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        out = run_simulate(args)
+        out = run_sweep(args) if args.command == "sweep" else run_simulate(args)
     except ValueError as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps(out, indent=2) if args.json else _text(out))
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(_sweep_text(out) if args.command == "sweep" else _text(out))
     return 0

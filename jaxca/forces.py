@@ -19,12 +19,16 @@ where ``V_in`` is what the grains above hand down.  A grain at rest is split
 into two half-grains (Fig. 5); each half sits in the groove between B and
 one diagonal and presses on both.  So B receives N/2 and DL and DR N/4 each.
 
-**Horizontal push of the halves** (Fig. 6).  A half-grain in a groove
-pushes its two supports apart.  Its centre lies half a cell sideways and one
-row above each support, so the contact line makes tan(alpha) = 1/2 with the
-vertical: the geometry constant ``k = 0.5``.  A half of load N/2 presses each
-support with N/4 vertically and k N/4 outward, so DL is pushed by -k N/4
-(towards -x), DR by +k N/4, and the two pushes on B cancel.
+**Horizontal push of the halves** (Fig. 6).  A half-grain presses on its
+diagonal support along the line joining the centres of diagonal Moore
+neighbours, i.e. at 45 degrees: its horizontal component equals its
+vertical one, so the geometry constant is ``k = tan(45 deg) = 1``.  A half of
+load N/2 presses B and its diagonal with N/4 each vertically; the diagonal
+also gets k N/4 outward.  So DL is pushed by -k N/4 (towards -x), DR by
++k N/4, and B by nothing (the two halves' pushes on it would cancel).
+(Reading the half-grain as sitting in the groove half a cell sideways gives
+k = 1/2 instead; with that value the friction rule leaves the crest of Sim I
+unchanged at the measured mu.  ``docs/friction-model.md`` records both.)
 
 **Friction and travelling forces** (Eq. 1, F = mu N).  A resting grain
 receives the horizontal force ``D = H_in + W_h`` (pushes from above plus the
@@ -56,7 +60,8 @@ import jax
 import jax.numpy as jnp
 
 PUSH_K = 1.0
-"""Geometry constant k = tan(alpha) = (1/2 cell) / (1 row) of the half-grain contact."""
+"""Geometry constant k = tan(alpha) of the half-grain contact: 45 degrees, the
+direction joining diagonal Moore neighbours."""
 
 _RESET = -1e30  # a carry can never survive a non-member cell
 

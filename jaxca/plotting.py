@@ -29,7 +29,10 @@ def plot_result(result, path, title=None, target=None):
     mean = occ.mean(axis=0)
     solid = scene.solid if scene.pipe is None else scene.solid  # the pipe is gone at the end
     nz, nx = scene.shape
-    panel_w = min(max(3.2 * nx / nz, 3.0), 7.0)
+    # Show only the columns that hold grains or walls (plus 3 cells), not the empty floor.
+    used = np.nonzero(mean.any(axis=0) | solid.any(axis=0))[0]
+    x_lo, x_hi = (max(used[0] - 3, 0), min(used[-1] + 4, nx)) if used.size else (0, nx)
+    panel_w = min(max(3.2 * (x_hi - x_lo) / nz, 3.0), 7.0)
     fig, axes = plt.subplots(1, 2, figsize=(2 * panel_w + 1.5, 3.6), constrained_layout=True)
     img = np.where(solid, 0.5, occ[0].astype(float))
     axes[0].imshow(img, origin="lower", cmap="Greys", vmin=0, vmax=1, extent=_extent(scene.shape),
@@ -47,6 +50,7 @@ def plot_result(result, path, title=None, target=None):
         axes[0].legend(loc="upper right", fontsize=8)
     for ax in axes:
         ax.set_xlabel("x (mm)")
+        ax.set_xlim(x_lo * CELL_MM, x_hi * CELL_MM)
     axes[0].set_ylabel("height (mm)")
     if title:
         fig.suptitle(title)

@@ -54,12 +54,19 @@ def monotone_violations(means, sems, increasing: bool, z: float = 3.0) -> list:
     return [int(i) for i in np.nonzero(d < -tol)[0]]
 
 
-def plot_sweeps(results, path, reference=None, target=None):
+PAPER_MARKS = (
+    ("experiment (Table 3)", 155.0, 30.0, {"color": "k", "ls": "--"}),
+    ("paper Sim I (gravity)", 122.5, 49.0, {"color": "C7", "ls": ":"}),
+    ("paper Sim II (friction)", 164.5, 38.5, {"color": "C3", "ls": "-."}),
+)
+"""Horizontal reference lines: label, width mm, height mm, line style."""
+
+
+def plot_sweeps(results, path, marks=PAPER_MARKS, measured=None):
     """Width and height against each swept parameter (one column per sweep).
 
-    ``reference``: optional ``(label, width_mm, height_mm)`` drawn as dotted
-    lines (e.g. Sim I); ``target``: ``(width_mm, height_mm)`` dashed (e.g. the
-    experiment).
+    ``marks``: ``(label, width_mm, height_mm, style)`` horizontal lines;
+    ``measured``: optional ``{param: value}`` drawn as vertical lines.
     """
     from jaxca.plotting import plt
 
@@ -74,10 +81,10 @@ def plot_sweeps(results, path, reference=None, target=None):
             edge = np.asarray(r["edge_hit_fraction"]) > 0
             if edge.any():
                 ax.plot(x[edge], m[edge], "rx", ms=9, label="grains reached the domain edge")
-            if target is not None:
-                ax.axhline(target[i], color="k", ls="--", lw=1, label="experiment")
-            if reference is not None:
-                ax.axhline(reference[1 + i], color="gray", ls=":", lw=1, label=reference[0])
+            for label, w, h, style in marks:
+                ax.axhline((w, h)[i], lw=1, label=label, **style)
+            if measured and r["param"] in measured:
+                ax.axvline(measured[r["param"]], color="C2", lw=1, ls=":", label="measured (Table 4)")
             ax.set_xlabel(r["param"])
             ax.set_ylabel(f"crest {key.split('_')[0]} (mm)")
             ax.grid(alpha=0.3)

@@ -56,3 +56,32 @@ def test_bad_input_one_line_no_traceback(argv):
     assert p.returncode == 2
     assert "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "error" in p.stderr
+
+
+def test_friction_and_tilt_cli(capsys):
+    out = run_json(capsys, "--rule", "friction", "--seeds", "2", "--width-cells", "9", "--height-cells", "6",
+                   "--mu-grain", "0.9", "--mu-floor", "0.43")
+    assert out["rule"] == "friction" and out["mass_conserved"] and out["params"]["mu_floor"] == pytest.approx(0.43)
+    out = run_json(capsys, "--rule", "friction", "--scene", "tilt", "--mu-floor", "0.6")
+    assert abs(out["onset_angle_deg"] - out["atan_mu_deg"]) <= out["resolution_deg"] + 1e-4
+
+
+def test_sweep_cli(capsys, tmp_path):
+    assert main(["sweep", "--param", "mu_floor=0.3:0.9:2", "--seeds", "2", "--width-cells", "9",
+                 "--height-cells", "6", "--json", "--quiet", "--plot", str(tmp_path / "s.png")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["sweeps"][0]["values"] == pytest.approx([0.3, 0.9]) and (tmp_path / "s.png").exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--rule", "friction", "--mu-floor", "-1"],
+    ["simulate", "--rule", "friction", "--mu-grain", "nan"],
+    ["simulate", "--rule", "friction", "--mu-wall", "inf"],
+    ["simulate", "--rule", "moore", "--scene", "tilt"],
+    ["sweep", "--param", "mu_floor=1:2"],
+    ["sweep", "--param", "mu_floor=-1:2:3"],
+])
+def test_bad_friction_input_one_line(argv):
+    p = subprocess.run([sys.executable, "-m", "jaxca", *argv, "--quiet"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1

@@ -7,6 +7,7 @@ import pytest
 from jaxca import engine, forces, metrics, scenes
 from jaxca.engine import ensemble_keys, simulate
 from jaxca.rules import FRICTION, MOORE
+from jaxca.sweeps import monotone_violations, sweep
 from jaxca.tilt import onset_angle
 
 force_pass = jax.jit(forces.force_pass, static_argnames=("k",))
@@ -101,12 +102,32 @@ def test_frictionless_pile_runs_to_the_edge_and_is_flagged():
     assert res.mass_conserved and res.edge_hit.all()
 
 
-def test_friction_widens_the_crest_at_measured_mu():
-    sc = scenes.cylinder(21, 14, margin=42)
-    a = metrics.crest(simulate(sc, MOORE, seeds=64).occ)
-    b = metrics.crest(simulate(sc, FRICTION, seeds=64, params=MEASURED).occ)
-    assert b["width_mm"]["mean"] > a["width_mm"]["mean"] + 3.5  # more than a cell wider
-    assert b["height_mm"]["mean"] <= a["height_mm"]["mean"]
+SWEEP_SCENE = scenes.cylinder(21, 14, margin=42)
+
+
+def test_sim2_direction_wider_and_lower_than_sim1():
+    """Sim II direction at the measured mu: clearly wider and lower than Sim I."""
+    a = metrics.crest(simulate(SWEEP_SCENE, MOORE, seeds=64).occ)
+    res = simulate(SWEEP_SCENE, FRICTION, seeds=64, params=MEASURED)
+    b = metrics.crest(res.occ)
+    assert res.all_settled and res.mass_conserved and not res.edge_hit.any()
+    assert b["width_mm"]["mean"] > a["width_mm"]["mean"] + 2 * 3.5  # two cells wider
+    assert b["height_mm"]["mean"] < a["height_mm"]["mean"] - 5 * b["height_mm"]["sem"]
+    assert b["height_mm"]["mean"] < a["height_mm"]["mean"] - 1.0
+
+
+@pytest.mark.parametrize("name,values,fixed", [
+    ("mu_floor", [0.2, 0.3, 0.43, 0.6, 0.9], {"mu_grain": 0.9}),
+    ("mu_grain", [0.3, 0.6, 0.9, 1.2], {"mu_floor": 0.43}),
+])
+def test_crest_is_monotone_in_mu(name, values, fixed):
+    """Width non-increasing and height non-decreasing in each mu, within 3 sem."""
+    r = sweep(SWEEP_SCENE, FRICTION, name, values, seeds=64, fixed=fixed)
+    assert not any(r["edge_hit_fraction"])
+    assert monotone_violations(r["width_mm"]["mean"], r["width_mm"]["sem"], increasing=False) == []
+    assert monotone_violations(r["height_mm"]["mean"], r["height_mm"]["sem"], increasing=True) == []
+    # The sweep really responds: friction matters over this range.
+    assert r["width_mm"]["mean"][0] > r["width_mm"]["mean"][-1] + 3.5
 
 
 def test_changing_mu_does_not_recompile():

@@ -40,3 +40,11 @@ def test_relief_and_flank_angle():
     assert metrics.relief_cells(heap) > 2 and metrics.relief_cells(flat) == 0
     assert abs(metrics.flank_angle_deg(heap) - 45) < 1e-6
     assert metrics.flank_angle_deg(flat) == 0
+
+
+def test_monotone_violations():
+    from jaxca.sweeps import monotone_violations
+
+    assert monotone_violations([5, 4, 4.1, 2], [0.1] * 4, increasing=False) == []
+    assert monotone_violations([5, 4, 6, 2], [0.1] * 4, increasing=False) == [1]
+    assert monotone_violations([1, 2, 3], [0.0] * 3, increasing=True) == []

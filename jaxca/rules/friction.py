@@ -19,6 +19,14 @@ Every step, on the old state:
 5. **Trains move as one body.**  If the head's slide is accepted, every grain
    of its train moves one cell the same way; if not, none does.  Mass stays
    exact: the tail cell empties and the head's target fills.
+6. **Stacks ride on a sliding body** (:func:`_carry_stacks`).  A grain that
+   makes no move of its own and rests on a grain that slides (B slides) is
+   carried one cell the same way: grain-grain friction (mu_grain) exceeds
+   the floor friction the body slides on, so the pile above a sliding base
+   moves with it as one 2D body.  Done bottom-up over rows; a run of carried
+   grains moves only if the cell past its end is free (vacant, not solid,
+   entered by no accepted move, or its own train head's target), and a free
+   cell claimed from both sides goes to neither, so no cell takes two grains.
 
 Move indices: 1 down, 2 lower left, 3 lower right (Table 2), 4 slide +x,
 5 slide -x.  With mu -> infinity no train ever forms and the rule is the
@@ -33,6 +41,7 @@ side cell; only used where the scene has solid cells).  A scene parameter
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -40,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.forces import PUSH_K, force_pass
+from jaxca.lattice import neighbour
 from jaxca.rules.base import GravityRule
 from jaxca.rules.moore import moore_choice
 
@@ -135,9 +145,75 @@ class FrictionRule(GravityRule):
         acc_l = accepted[SLIDE_LEFT - 1][:, ::-1]
         go_l = (in_l & jnp.take_along_axis(acc_l, end_l, axis=-1))[:, ::-1]
         out = list(accepted)
+        go_r, go_l = _carry_stacks(ctx, accepted, self.moves, go_r, go_l)
         out[SLIDE_RIGHT - 1] = go_r
         out[SLIDE_LEFT - 1] = go_l
         return out
+
+
+def _run_claims(cand, train, free):
+    """One row, moving towards +x: which candidates move, and the cell each run claims.
+
+    ``cand``: grains that would be carried by +1; ``train``: grains of this
+    row that already slide by +1 (accepted trains, head last); ``free``:
+    cells no grain enters otherwise.  A maximal run of ``cand | train``
+    moves when the cell just past its end is free or is its train head's own
+    target.  Returns ``(ok, claim)``: per cell, does its run end at such a
+    cell; and the free cells claimed by a run of candidates.
+    """
+    nx = cand.shape[-1]
+    idx = jnp.arange(nx)
+    member = cand | train
+    end = jax.lax.cummin(jnp.where(member, nx, idx), axis=0, reverse=True)
+    head_target = jnp.concatenate([jnp.zeros((1,), bool), train[:-1]])
+    end_ok = jnp.concatenate([free | head_target, jnp.zeros((1,), bool)])  # index nx: off the domain
+    ok = member & end_ok[end]
+    claims = jnp.zeros((nx + 1,), bool).at[jnp.where(cand & ok, end, nx)].set(True)[:nx] & free
+    return ok, claims
+
+
+def _carry_stacks(ctx, accepted, moves, go_r, go_l):
+    """Grains resting on a sliding grain slide with it (bottom-up over rows).
+
+    A grain whose cell below (B) slides by +1 and that makes no move of its
+    own is carried by +1 when the run of carried or sliding grains of its
+    row that it belongs to ends at a free cell: vacant, not solid, and the
+    target of no accepted move (or the target of that run's own train head).
+    Mirror for -1.  A free cell claimed from both sides goes to neither, so
+    every cell receives at most one grain.
+    """
+    occ = ctx.occ
+    taken = functools.reduce(
+        jnp.logical_or, [neighbour(a, tuple(-o for o in d), False) for a, d in zip(accepted, moves)]
+    )
+    busy = functools.reduce(jnp.logical_or, accepted) | go_r | go_l
+    free = ~occ & ~taken
+    if ctx.solid is not None:
+        free = free & ~ctx.solid
+
+    def row(carry, x):
+        below_r, below_l = carry
+        o, bz, fr, tr, tl = x
+        cand_r = o & below_r & ~bz
+        cand_l = o & below_l & ~bz
+        ok_r, claim_r = _run_claims(cand_r, tr, fr)
+        ok_l, claim_l = _run_claims(cand_l[::-1], tl[::-1], fr[::-1])
+        ok_l, claim_l = ok_l[::-1], claim_l[::-1]
+        clash = claim_r & claim_l
+        nx = o.shape[0]
+        idx = jnp.arange(nx)
+        end_r = jax.lax.cummin(jnp.where(cand_r | tr, nx, idx), axis=0, reverse=True)
+        end_l = nx - 1 - jax.lax.cummin(jnp.where((cand_l | tl)[::-1], nx, idx), axis=0, reverse=True)[::-1]
+        clash_pad = jnp.concatenate([clash, jnp.zeros((1,), bool)])
+        clash_pad_l = jnp.concatenate([jnp.zeros((1,), bool), clash])  # index shifted by one: -1 -> 0
+        mv_r = tr | (cand_r & ok_r & ~clash_pad[end_r])
+        mv_l = tl | (cand_l & ok_l & ~clash_pad_l[end_l + 1])
+        return (mv_r, mv_l), (mv_r, mv_l)
+
+    nx = occ.shape[1]
+    init = (jnp.zeros((nx,), bool), jnp.zeros((nx,), bool))
+    _, (mv_r, mv_l) = jax.lax.scan(row, init, (occ, busy, free, go_r, go_l))
+    return mv_r, mv_l
 
 
 def _no_squeezed(in_train, end, squeezed):
