@@ -27,6 +27,13 @@ def _nonneg_int(s):
     return v
 
 
+def _seed(s):
+    v = int(s)
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**32), got {v}")
+    return v
+
+
 def _pos_int(s):
     v = int(s)
     if v < 1:
@@ -45,9 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rule", choices=sorted(RULES), default="moore",
                    help="neumann (Table 1), moore (Table 2), friction (Section 4: Moore + H > mu N)")
     s.add_argument("--seeds", type=_pos_int, default=256, help="ensemble size")
-    s.add_argument("--seed", type=_nonneg_int, default=0, help="base seed; member i uses fold_in(key(seed), i)")
-    s.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells of 3.5 mm")
-    s.add_argument("--height-cells", type=_pos_int, default=14, help="cylinder block height, cells of 3.5 mm")
+    s.add_argument("--seed", type=_seed, default=0, help="base seed; member i uses fold_in(key(seed), i)")
+    s.add_argument("--width-cells", type=_pos_int, default=None,
+                   help="cylinder block width, cells of 3.5 mm (default 21 = 71.5 mm)")
+    s.add_argument("--height-cells", type=_pos_int, default=None,
+                   help="cylinder block height, cells of 3.5 mm (default 14 = 50 mm)")
     s.add_argument("--domain-width-cells", type=_pos_int, default=None,
                    help="cylinder domain width in cells (default: block + 2 x height, the Moore run-out bound)")
     s.add_argument("--lift-speed", type=float, default=None,
@@ -59,9 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"],
                    help="friction rule: grain-wall coefficient (not measured in the paper; used only where"
                         " the scene has walls)")
-    s.add_argument("--tilt-substrate", choices=("floor", "grain"), default="floor",
-                   help="tilt scene: grains on the plane (mu_floor) or on glued grains (mu_grain)")
-    s.add_argument("--tilt-layers", type=_pos_int, default=1, help="tilt scene: layers of free grains")
+    s.add_argument("--tilt-substrate", choices=("floor", "grain"), default=None,
+                   help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
+    s.add_argument("--tilt-layers", type=_pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
     s.add_argument("--max-steps", type=_nonneg_int, default=2000, help="step cap")
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
@@ -72,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--param", action="append", metavar="NAME=START:STOP:NUM", default=None,
                    help="parameter to sweep, repeatable (default: mu_floor=0.1:1.2:12 and mu_grain=0.3:1.5:13)")
     w.add_argument("--seeds", type=_pos_int, default=64, help="ensemble size per value")
-    w.add_argument("--seed", type=_nonneg_int, default=0, help="base seed (the same keys for every value)")
+    w.add_argument("--seed", type=_seed, default=0, help="base seed (the same keys for every value)")
     w.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="fixed mu_grain")
     w.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="fixed mu_floor")
     w.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"], help="fixed mu_wall")
@@ -100,6 +109,7 @@ def _parse_range(text):
 def run_sweep(args) -> dict:
     from jaxca.sweeps import plot_sweeps, sweep
 
+    _check_plot_path(args.plot)
     specs = [_parse_range(t) for t in (args.param or ["mu_floor=0.1:1.2:12", "mu_grain=0.3:1.5:13"])]
     fixed = _mu(args)
     rule = get_rule("friction")
@@ -108,6 +118,8 @@ def run_sweep(args) -> dict:
     for name, values in specs:
         if name not in rule.param_names:
             raise ValueError(f"unknown parameter {name!r}; choose from {rule.param_names}")
+        if name == "mu_wall" and not scene.has_solid:
+            raise ValueError("mu_wall has no effect on the cylinder: it has no walls once the pipe is lifted")
         check_mu(name, values)
         if not args.quiet:
             print(f"sweeping {name} over {len(values)} values x {args.seeds} seeds", file=sys.stderr)
@@ -134,11 +146,32 @@ def _sweep_text(out):
     return "\n".join(lines)
 
 
+_SCENE_FLAGS = {
+    "cylinder": ("width_cells", "height_cells", "domain_width_cells", "lift_speed"),
+    "tilt": ("tilt_substrate", "tilt_layers"),
+    "hourglass": (),
+}
+
+
+def _check_flags(args):
+    """Refuse flags that the chosen scene would silently ignore."""
+    for scene, flags in _SCENE_FLAGS.items():
+        if scene == args.scene:
+            continue
+        for f in flags:
+            if getattr(args, f) is not None:
+                raise ValueError(f"--{f.replace('_', '-')} applies to the {scene} scene, not {args.scene}")
+    if args.scene == "tilt" and args.plot:
+        raise ValueError("--plot is not available for the tilt scene (its result is one angle)")
+
+
 def _make_scene(args):
     if args.scene == "cylinder":
+        width = 21 if args.width_cells is None else args.width_cells
+        height = 14 if args.height_cells is None else args.height_cells
         # The friction rule has no run-out bound; give it three block heights of floor each side.
-        margin = args.height_cells * (3 if args.rule == "friction" else 1)
-        return scenes.cylinder(args.width_cells, args.height_cells, margin=margin,
+        margin = height * (3 if args.rule == "friction" else 1)
+        return scenes.cylinder(width, height, margin=margin,
                                domain_width=args.domain_width_cells, lift_speed=args.lift_speed)
     return scenes.hourglass()
 
@@ -154,13 +187,26 @@ def run_tilt(args) -> dict:
     if args.rule != "friction":
         raise ValueError("the tilt scene measures friction: use --rule friction")
     t0 = time.perf_counter()
-    out = onset_angle(get_rule("friction"), _mu(args), substrate=args.tilt_substrate, layers=args.tilt_layers)
-    return {"scene": "tilt", "rule": "friction", "substrate": args.tilt_substrate, "layers": args.tilt_layers,
+    substrate = args.tilt_substrate or "floor"
+    layers = args.tilt_layers or 1
+    out = onset_angle(get_rule("friction"), _mu(args), substrate=substrate, layers=layers)
+    return {"scene": "tilt", "rule": "friction", "substrate": substrate, "layers": layers,
             "onset_angle_deg": out["onset_deg"], "atan_mu_deg": out["atan_mu_deg"], "mu": out["mu"],
             "resolution_deg": out["resolution_deg"], "wall_s": time.perf_counter() - t0}
 
 
+def _check_plot_path(path):
+    import os
+
+    if path:
+        folder = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(folder):
+            raise ValueError(f"cannot write {path}: folder {folder} does not exist")
+
+
 def run_simulate(args) -> dict:
+    _check_flags(args)
+    _check_plot_path(args.plot)
     if args.scene == "tilt":
         return run_tilt(args)
     scene = _make_scene(args)
@@ -230,7 +276,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         out = run_sweep(args) if args.command == "sweep" else run_simulate(args)
-    except ValueError as e:
+    except (ValueError, OSError) as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
     if args.json:

@@ -44,7 +44,7 @@ import numpy as np
 
 from jaxca.lattice import neighbour, row_index, side_edge_mask
 from jaxca.rules.base import Context, GravityRule
-from jaxca.scenes import Scene, check_lift_speed
+from jaxca.scenes import Scene, check_scene_param
 
 
 class State(NamedTuple):
@@ -294,15 +294,31 @@ def resolve_params(scene: Scene, rule: GravityRule, params: Optional[Mapping], n
         merged[k] = v
     out = {}
     for k in names:
-        v = np.asarray(merged[k], dtype=np.float32)
+        try:
+            v = np.asarray(merged[k], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"parameter {k!r} must be a number or an array of numbers, got {merged[k]!r}") from None
         if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != n):
             raise ValueError(f"parameter {k!r} must be a scalar or have shape ({n},), got {v.shape}")
-        if k == "lift_speed":
-            check_lift_speed(v)
-        elif hasattr(rule, "check_param"):
+        if k in scene.param_names:
+            check_scene_param(k, v)
+        else:
             rule.check_param(k, v)
-        out[k] = jnp.broadcast_to(jnp.asarray(v), (n,))
+        if np.any(np.abs(v) > np.finfo(np.float32).max):
+            raise ValueError(f"parameter {k!r} = {v} is beyond float32 range")
+        out[k] = jnp.broadcast_to(jnp.asarray(v, jnp.float32), (n,))
     return out
+
+
+def _as_int(name, value, minimum=0, maximum=None):
+    """``value`` as an int in [minimum, maximum), or a ``ValueError``."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok and isinstance(value, float) and value.is_integer():
+        value, ok = int(value), True
+    if not ok or value < minimum or (maximum is not None and value >= maximum):
+        bound = f" and < {maximum}" if maximum is not None else ""
+        raise ValueError(f"{name} must be an integer >= {minimum}{bound}, got {value!r}")
+    return int(value)
 
 
 def simulate(
@@ -334,14 +350,12 @@ def simulate(
     """
     _check_shape(scene, rule)
     if keys is None:
-        if isinstance(seeds, bool) or int(seeds) != seeds or seeds < 1:
-            raise ValueError(f"seeds must be a positive integer, got {seeds!r}")
-        if int(seed) != seed or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        keys = ensemble_keys(int(seed), int(seeds))
+        seeds = _as_int("seeds", seeds, 1)
+        seed = _as_int("seed", seed, 0, 2**32)  # keys are 32-bit: larger seeds would alias
+        keys = ensemble_keys(seed, seeds)
     n = keys.shape[0]
-    if int(max_steps) != max_steps or max_steps < 0:
-        raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+    max_steps = _as_int("max_steps", max_steps, 0, 2**31 - 1)
+    chunk = _as_int("chunk", chunk, 1)
     occ0 = np.asarray(scene.init if init is None else init, dtype=bool)
     if occ0.shape == scene.shape:
         occ0 = np.broadcast_to(occ0, (n, *scene.shape))

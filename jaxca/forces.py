@@ -78,6 +78,7 @@ class Forces(NamedTuple):
     floor: jnp.ndarray  # (nx,) vertical reaction of the floor per column
     absorbed: jnp.ndarray  # scalar: vertical load taken by other solids and the domain edges
     wall: jnp.ndarray  # scalar: vertical load held by wall friction
+    contact_mu: jnp.ndarray  # (nz, nx): mu of each cell's contact with the cell below
 
 
 def _lindley(a, member):
@@ -185,12 +186,12 @@ def force_pass(
         v_next = jnp.where(bgr, v_at, 0.0)
         h_next = jnp.where(bgr, h_at, 0.0)
         to_solid = jnp.where(bgr, 0.0, v_at)
-        out = (n, d, c, c_r, c_l, at_rest, to_solid, edge, jnp.sum(held))
+        out = (n, d, c, c_r, c_l, at_rest, to_solid, edge, jnp.sum(held), mu)
         return (v_next, h_next), out
 
     init = (jnp.zeros((nx,), dtype), jnp.zeros((nx,), dtype))
     _, outs = jax.lax.scan(row, init, xs)
-    n, d, c, c_r, c_l, at_rest, to_solid, edge, held = jax.tree.map(lambda a: a[::-1], outs)
+    n, d, c, c_r, c_l, at_rest, to_solid, edge, held, mu = jax.tree.map(lambda a: a[::-1], outs)
     floor = to_solid[0]  # everything the bottom row hands down lands on the floor
     absorbed = jnp.sum(to_solid[1:]) + jnp.sum(edge)
-    return Forces(n, d, c, c_r, c_l, at_rest, floor, absorbed, jnp.sum(held))
+    return Forces(n, d, c, c_r, c_l, at_rest, floor, absorbed, jnp.sum(held), mu)

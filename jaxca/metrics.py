@@ -65,6 +65,8 @@ def crest(occ, region=None) -> dict:
     Returns ``{"width_mm": summary, "height_mm": summary}`` (see :func:`summary`).
     """
     occ = np.asarray(occ, bool)
+    if occ.ndim not in (2, 3):
+        raise ValueError(f"crest needs a lattice (nz, nx) or an ensemble (B, nz, nx), got shape {occ.shape}")
     if region is not None:
         occ = crop(occ, region)
     if occ.ndim == 2:

@@ -27,7 +27,7 @@ def plot_result(result, path, title=None, target=None):
     scene = result.scene
     occ = result.occ
     mean = occ.mean(axis=0)
-    solid = scene.solid if scene.pipe is None else scene.solid  # the pipe is gone at the end
+    solid = scene.solid  # a lifted pipe is gone by the end of the run
     nz, nx = scene.shape
     # Show only the columns that hold grains or walls (plus 3 cells), not the empty floor.
     used = np.nonzero(mean.any(axis=0) | solid.any(axis=0))[0]

@@ -137,8 +137,21 @@ def check_lift_speed(v) -> None:
         raise ValueError(f"lift_speed must be finite and > 0 rows per step, got {v}")
 
 
+def check_tilt(v) -> None:
+    """Raise ``ValueError`` unless every tilt (degrees) is finite and in [0, 90)."""
+    v = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(v)) or np.any(v < 0) or np.any(v >= 90):
+        raise ValueError(f"tilt_deg must be finite and in [0, 90) degrees, got {v}")
+
+
+def check_scene_param(name, value) -> None:
+    """Validate a traced scene parameter (``lift_speed`` or ``tilt_deg``)."""
+    {"lift_speed": check_lift_speed, "tilt_deg": check_tilt}[name](value)
+
+
 def _positive_int(name, value, minimum=1):
-    if isinstance(value, bool) or int(value) != value or value < minimum:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)) or int(value) != value \
+            or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 

@@ -49,6 +49,12 @@ def test_progress_on_stderr(capsys):
     ["--width-cells", "30", "--domain-width-cells", "20"],
     ["--lift-speed", "nan"],
     ["--lift-speed", "-1"],
+    ["--seed", "4294967296"],
+    ["--seed", "99999999999999999999999"],
+    ["--plot", "/nonexistent/folder/x.png"],
+    ["--scene", "hourglass", "--width-cells", "30"],
+    ["--rule", "friction", "--scene", "tilt", "--lift-speed", "1"],
+    ["--rule", "friction", "--mu-floor", "1e39"],
 ])
 def test_bad_input_one_line_no_traceback(argv):
     p = subprocess.run([sys.executable, "-m", "jaxca", "simulate", "--quiet", *argv],
@@ -80,6 +86,7 @@ def test_sweep_cli(capsys, tmp_path):
     ["simulate", "--rule", "moore", "--scene", "tilt"],
     ["sweep", "--param", "mu_floor=1:2"],
     ["sweep", "--param", "mu_floor=-1:2:3"],
+    ["sweep", "--param", "mu_wall=0.1:1:3"],
 ])
 def test_bad_friction_input_one_line(argv):
     p = subprocess.run([sys.executable, "-m", "jaxca", *argv, "--quiet"], capture_output=True, text=True, timeout=120)

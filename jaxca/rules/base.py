@@ -56,6 +56,10 @@ class GravityRule(abc.ABC):
         """Traced parameters this rule reads (none for gravity-only rules)."""
         return ()
 
+    def check_param(self, name, value) -> None:
+        """Validate a traced parameter outside jit (``ValueError`` if bad)."""
+        raise ValueError(f"rule {self.name!r} has no parameter {name!r}")
+
     @abc.abstractmethod
     def propose(self, ctx: Context):
         """Return ``(choice, aux)``: int8 ``shape`` proposals (0 = stay,

@@ -7,13 +7,15 @@ Every step, on the old state:
    grain with a vacant cell below or diagonally below goes there.
 2. **Forces.**  For the grains the Moore rule leaves at rest,
    :func:`jaxca.forces.force_pass` computes N, H and the carries c_R, c_L.
-3. **Slides ("next vacant cell").**  A maximal run of resting grains along a
-   row whose carry towards +x is positive, and whose last grain has a vacant
-   cell next to it, is a *train*: the horizontal force exceeds the friction
-   of every grain in it (Eq. 1 summed along the chain).  Its head proposes
-   the sideways move into that vacant cell; mirror for -x.  A grain that
-   belongs to a rightward and a leftward train at once is squeezed, and both
-   trains are cancelled.
+3. **Slides ("next vacant cell").**  The *pushed chain* is a maximal run of
+   resting grains along a row that are pushed towards +x (D > 0 or a
+   positive carry c_R) and whose last grain has a vacant cell next to it.
+   Its sliding body, the *train*, is the longest end part of the chain whose
+   total push exceeds its total friction: Eq. 1 applied to the body,
+   sum (D - C) > 0 (:func:`_sliding_bodies`; no train when no end part
+   qualifies).  The train's head proposes the sideways move into the vacant
+   cell; mirror for -x.  A grain in a rightward and a leftward train at once
+   is squeezed, and both trains are cancelled.
 4. **Accept** as usual: a grain from above first (rank 0), then diagonal
    movers (rank 1), then slides (rank 2), random tie-breaks inside a rank.
 5. **Trains move as one body.**  If the head's slide is accepted, every grain
@@ -21,9 +23,10 @@ Every step, on the old state:
    exact: the tail cell empties and the head's target fills.
 6. **Stacks ride on a sliding body** (:func:`_carry_stacks`).  A grain that
    makes no move of its own and rests on a grain that slides (B slides) is
-   carried one cell the same way: grain-grain friction (mu_grain) exceeds
-   the floor friction the body slides on, so the pile above a sliding base
-   moves with it as one 2D body.  Done bottom-up over rows; a run of carried
+   carried one cell the same way when grain-grain friction holds it at least
+   as well as the body is held where it slides (mu_grain >= mu_floor for a
+   body on the floor), so the pile above a sliding base moves with it as
+   one 2D body.  Done bottom-up over rows; a run of carried
    grains moves only if the cell past its end is free (vacant, not solid,
    entered by no accepted move, or its own train head's target), and a free
    cell claimed from both sides goes to neither, so no cell takes two grains.
@@ -67,20 +70,62 @@ def check_mu(name, value):
         raise ValueError(f"{name} must be finite and >= 0, got {value}")
 
 
-def _trains(member, head):
-    """For each cell, the index of the head its train ends at, along +x.
+CARRY_TOL = 1e-5
+"""A body slides only if its excess push beats friction by more than this
+many grain weights (times 1 + the head's load): float32 rounding of a
+balanced chain never starts a slide."""
 
-    ``member`` marks grains with positive carry; a train is a maximal run of
-    members whose last cell is a ``head``.  Returns ``(end, valid)``: the
-    first index >= x that is a head or a non-member, and whether that index
-    is a head (so x belongs to a train).
+
+def _segmented_cummin(values, start):
+    """Running minimum along the last axis, restarted where ``start`` is True."""
+
+    def combine(left, right):
+        f1, v1 = left
+        f2, v2 = right
+        return f1 | f2, jnp.where(f2, v2, jnp.minimum(v1, v2))
+
+    return jax.lax.associative_scan(combine, (start, values), axis=values.ndim - 1)[1]
+
+
+def _sliding_bodies(excess, pushed, vacant_next, load):
+    """Trains moving towards +x along the last axis (Eq. 1 applied to a body).
+
+    Args:
+      excess: ``D - C`` per cell (push towards +x minus friction capacity).
+      pushed: resting grains pushed towards +x or carrying a +x excess; the
+        candidates form runs along the row.
+      vacant_next: the next cell towards +x is vacant.
+      load: N per cell (for the tolerance).
+
+    A run whose last grain b has a vacant next cell slides when some suffix
+    [j..b] of it has total excess > 0; the body is the *longest* such
+    suffix: every grain x >= j* where j* is the first j with
+    sum_{j..b} (D - C) > 0.  With prefix sums P of the run (P = 0 before its
+    start), x is in the body iff min(0, min_{k < x} P(k)) < P(b).
+
+    Returns ``(end, member)``: the index of each cell's run end, and whether
+    the cell belongs to a sliding body.
     """
-    nx = member.shape[-1]
+    nx = excess.shape[-1]
     idx = jnp.arange(nx)
-    stop = ~member | head
-    end = jax.lax.cummin(jnp.where(stop, idx, nx - 1), axis=member.ndim - 1, reverse=True)
-    valid = member & jnp.take_along_axis(head, end, axis=-1)
-    return end, valid
+    prev = jnp.concatenate([jnp.zeros_like(pushed[..., :1]), pushed[..., :-1]], axis=-1)
+    start = pushed & ~prev
+    a = jnp.where(pushed, excess, 0.0)
+    csum = jnp.cumsum(a, axis=-1)
+    run_start = jax.lax.cummax(jnp.where(start, idx, 0), axis=a.ndim - 1)
+    csum_before = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum[..., :-1]], axis=-1)
+    p = csum - jnp.take_along_axis(csum_before, run_start, axis=-1)
+    m = _segmented_cummin(p, start)  # min_{s <= k <= x} P(k)
+    m_before = jnp.concatenate([jnp.zeros_like(m[..., :1]), m[..., :-1]], axis=-1)
+    q = jnp.where(start, 0.0, jnp.minimum(m_before, 0.0))  # min(0, min_{s <= k < x} P(k))
+    # ``end``: the last cell of the run each member belongs to.
+    last = jnp.where(pushed & ~jnp.concatenate([pushed[..., 1:], jnp.zeros_like(pushed[..., :1])], -1), idx, nx - 1)
+    end = jax.lax.cummin(jnp.where(pushed, last, nx - 1), axis=a.ndim - 1, reverse=True)
+    p_end = jnp.take_along_axis(p, end, axis=-1)
+    tol = CARRY_TOL * (1.0 + jnp.take_along_axis(load, end, axis=-1))
+    head_ok = jnp.take_along_axis(pushed & vacant_next, end, axis=-1)
+    member = pushed & head_ok & (q < p_end - tol)
+    return end, member
 
 
 @dataclass(frozen=True)
@@ -123,29 +168,31 @@ class FrictionRule(GravityRule):
         vacant_right = ~ctx.blocked_at((0, 1))
         vacant_left = ~ctx.blocked_at((0, -1))
         # The pushed chain: resting grains pushed towards +x (or carrying a
-        # rightward excess), contiguous up to a head with excess left over.
-        mem_r = f.at_rest & ((f.carry_right > 0) | (f.push > 0))
-        mem_l = f.at_rest & ((f.carry_left > 0) | (f.push < 0))
-        squeezed = mem_r & mem_l
-        end_r, in_r = _trains(mem_r, mem_r & vacant_right & (f.carry_right > 0))
-        # Leftward trains: the same along a flipped row.
-        end_l, in_l = _trains(mem_l[:, ::-1], (mem_l & vacant_left & (f.carry_left > 0))[:, ::-1])
+        # rightward excess); its sliding body is the longest end part whose
+        # total push exceeds its total friction.
+        push_r = f.at_rest & ((f.carry_right > 0) | (f.push > 0))
+        push_l = f.at_rest & ((f.carry_left > 0) | (f.push < 0))
+        end_r, in_r = _sliding_bodies(f.push - f.resist, push_r, vacant_right, f.load)
+        # Leftward bodies: the same along a flipped row.
+        end_l, in_l = _sliding_bodies((-f.push - f.resist)[:, ::-1], push_l[:, ::-1], vacant_left[:, ::-1],
+                                      f.load[:, ::-1])
+        squeezed = in_r & in_l[:, ::-1]
         # A train with a squeezed grain is cancelled: count squeezed grains per train.
         ok_r = _no_squeezed(in_r, end_r, squeezed)
         ok_l = _no_squeezed(in_l, end_l, squeezed[:, ::-1])
         head_r = in_r & (end_r == jnp.arange(occ.shape[1])) & ok_r
         head_l = (in_l & (end_l == jnp.arange(occ.shape[1])) & ok_l)[:, ::-1]
         choice = jnp.where(gravity > 0, gravity, jnp.where(head_r, SLIDE_RIGHT, jnp.where(head_l, SLIDE_LEFT, 0)))
-        aux = (in_r & ok_r, end_r, (in_l & ok_l), end_l)
+        aux = (in_r & ok_r, end_r, (in_l & ok_l), end_l, f.contact_mu)
         return choice.astype(jnp.int8), aux
 
     def followers(self, ctx, aux, accepted):
-        in_r, end_r, in_l, end_l = aux
+        in_r, end_r, in_l, end_l, contact_mu = aux
         go_r = in_r & jnp.take_along_axis(accepted[SLIDE_RIGHT - 1], end_r, axis=-1)
         acc_l = accepted[SLIDE_LEFT - 1][:, ::-1]
         go_l = (in_l & jnp.take_along_axis(acc_l, end_l, axis=-1))[:, ::-1]
         out = list(accepted)
-        go_r, go_l = _carry_stacks(ctx, accepted, self.moves, go_r, go_l)
+        go_r, go_l = _carry_stacks(ctx, accepted, self.moves, go_r, go_l, contact_mu)
         out[SLIDE_RIGHT - 1] = go_r
         out[SLIDE_LEFT - 1] = go_l
         return out
@@ -172,16 +219,20 @@ def _run_claims(cand, train, free):
     return ok, claims
 
 
-def _carry_stacks(ctx, accepted, moves, go_r, go_l):
+def _carry_stacks(ctx, accepted, moves, go_r, go_l, contact_mu):
     """Grains resting on a sliding grain slide with it (bottom-up over rows).
 
     A grain whose cell below (B) slides by +1 and that makes no move of its
-    own is carried by +1 when the run of carried or sliding grains of its
-    row that it belongs to ends at a free cell: vacant, not solid, and the
-    target of no accepted move (or the target of that run's own train head).
-    Mirror for -1.  A free cell claimed from both sides goes to neither, so
-    every cell receives at most one grain.
+    own is carried by +1 when (a) grain-grain friction holds it to the body
+    at least as well as the body is held where it slides (mu_grain >= the
+    body's contact mu: mu_floor for a body on the floor), and (b) the run of
+    carried or sliding grains of its row that it belongs to ends at a free
+    cell: vacant, not solid, and the target of no accepted move (or the
+    target of that run's own train head).  Mirror for -1.  A free cell
+    claimed from both sides goes to neither, so every cell receives at most
+    one grain.
     """
+    mu_grain = ctx.params["mu_grain"]
     occ = ctx.occ
     taken = functools.reduce(
         jnp.logical_or, [neighbour(a, tuple(-o for o in d), False) for a, d in zip(accepted, moves)]
@@ -192,10 +243,10 @@ def _carry_stacks(ctx, accepted, moves, go_r, go_l):
         free = free & ~ctx.solid
 
     def row(carry, x):
-        below_r, below_l = carry
-        o, bz, fr, tr, tl = x
-        cand_r = o & below_r & ~bz
-        cand_l = o & below_l & ~bz
+        below_r, below_l, body_mu_r, body_mu_l = carry
+        o, bz, fr, tr, tl, cmu = x
+        cand_r = o & below_r & ~bz & (mu_grain >= body_mu_r)
+        cand_l = o & below_l & ~bz & (mu_grain >= body_mu_l)
         ok_r, claim_r = _run_claims(cand_r, tr, fr)
         ok_l, claim_l = _run_claims(cand_l[::-1], tl[::-1], fr[::-1])
         ok_l, claim_l = ok_l[::-1], claim_l[::-1]
@@ -208,11 +259,15 @@ def _carry_stacks(ctx, accepted, moves, go_r, go_l):
         clash_pad_l = jnp.concatenate([jnp.zeros((1,), bool), clash])  # index shifted by one: -1 -> 0
         mv_r = tr | (cand_r & ok_r & ~clash_pad[end_r])
         mv_l = tl | (cand_l & ok_l & ~clash_pad_l[end_l + 1])
-        return (mv_r, mv_l), (mv_r, mv_l)
+        # The body's contact mu rides up the stack; a train cell starts its own.
+        mu_r = jnp.where(tr, cmu, body_mu_r)
+        mu_l = jnp.where(tl, cmu, body_mu_l)
+        return (mv_r, mv_l, mu_r, mu_l), (mv_r, mv_l)
 
     nx = occ.shape[1]
-    init = (jnp.zeros((nx,), bool), jnp.zeros((nx,), bool))
-    _, (mv_r, mv_l) = jax.lax.scan(row, init, (occ, busy, free, go_r, go_l))
+    zero = jnp.zeros((nx,), contact_mu.dtype)
+    init = (jnp.zeros((nx,), bool), jnp.zeros((nx,), bool), zero, zero)
+    _, (mv_r, mv_l) = jax.lax.scan(row, init, (occ, busy, free, go_r, go_l, contact_mu))
     return mv_r, mv_l
 
 
