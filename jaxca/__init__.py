@@ -11,6 +11,7 @@ Modules follow the paper ("Analysis of granular flow by cellular automata"):
 * :mod:`jaxca.scenes` -- the pipe-lift cylinder (Fig. 9) and the hourglass
   (Figs. 2, 3);
 * :mod:`jaxca.metrics` -- crest width, height and profile (Table 5);
+* :mod:`jaxca.relax` -- the mean-field (expected-flux) relaxation, soft crest metrics;
 * :mod:`jaxca.reference` -- a slow NumPy reference used by the tests.
 """
 from jaxca.engine import Result, State, ensemble_keys, make_step, simulate
