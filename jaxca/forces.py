@@ -48,6 +48,12 @@ reaches a wall presses on it with normal force E = c, and wall friction
 holds up to ``mu_wall E`` of the grain's load (Janssen); one that reaches a
 solid or a moving grain is absorbed.
 
+**Step thrust** (``step_thrust``): W tan(beta) of each resting grain at the
+edge of a step of slope tan(beta) = 1/m (see :func:`_step_slope`).  It is an
+output only; :class:`jaxca.rules.friction.FrictionRule` adds it to D for the
+Eq. 1 test of sliding bodies, and it is not handed down
+(``docs/friction-model.md`` section 6a).
+
 Shapes: every per-cell output is ``(nz, nx)`` float; loads are in units of
 one grain's weight.  Computed as one ``lax.scan`` over rows from the top,
 with an associative (max-plus) scan along each row.
@@ -79,6 +85,7 @@ class Forces(NamedTuple):
     absorbed: jnp.ndarray  # scalar: vertical load taken by other solids and the domain edges
     wall: jnp.ndarray  # scalar: vertical load held by wall friction
     contact_mu: jnp.ndarray  # (nz, nx): mu of each cell's contact with the cell below
+    step_thrust: jnp.ndarray  # (nz, nx): W tan(beta) of step-edge grains, + is +x
 
 
 def _lindley(a, member):
@@ -102,6 +109,34 @@ def _shift_x(a, d, fill):
     if d > 0:
         return jnp.concatenate([a[..., d:], pad], axis=-1)
     return jnp.concatenate([pad, a[..., : n + d]], axis=-1)
+
+
+def _step_slope(blocked_row, grain_below, blocked_below):
+    """tan(beta) of the step each grain of a row stands on, signed (+ is +x).
+
+    A grain whose side cell towards +x is vacant, while the cells below
+    from its DR on are a terrace of ``m >= 1`` grains that ends at a vacant
+    cell, stands at the edge of a step: the surface falls one cell over
+    those ``m`` cells, so its slope is tan(beta) = 1/m (m = 1 is the
+    lattice's 45-degree flank).  A terrace that ends at a solid or at the
+    domain edge is no step down (no slope).  Mirror for -x; a grain open on
+    both sides gets the difference.
+    """
+    nx = blocked_row.shape[-1]
+    idx = jnp.arange(nx)
+    vacant_below = jnp.concatenate([~blocked_below, jnp.zeros((1,), bool)])  # index nx: the edge
+    # First non-grain cell of the row below at or right of x (nx past the edge), and the run length.
+    nf_r = jax.lax.cummin(jnp.where(grain_below, nx, idx), axis=0, reverse=True)
+    drop_r = vacant_below[nf_r]
+    nf_l = jax.lax.cummax(jnp.where(grain_below, -1, idx), axis=0)
+    drop_l = jnp.concatenate([jnp.zeros((1,), bool), ~blocked_below])[nf_l + 1]  # index -1: the edge
+    m_r = _shift_x(jnp.where(drop_r, nf_r - idx, 0), 1, 0)
+    m_l = _shift_x(jnp.where(drop_l, idx - nf_l, 0), -1, 0)
+    open_r = ~_shift_x(blocked_row, 1, True)
+    open_l = ~_shift_x(blocked_row, -1, True)
+    t_r = jnp.where(open_r & (m_r > 0), 1.0 / jnp.maximum(m_r, 1), 0.0)
+    t_l = jnp.where(open_l & (m_l > 0), 1.0 / jnp.maximum(m_l, 1), 0.0)
+    return t_r - t_l
 
 
 def force_pass(
@@ -156,7 +191,9 @@ def force_pass(
         at_rest = o & bb & dl & dr
         lies = o & bb & ~at_rest
         n = jnp.where(o, w_n + v_in, 0.0)
-        d = jnp.where(at_rest, w_h + h_in, 0.0)
+        d = w_h + h_in
+        d = jnp.where(at_rest, d, 0.0)
+        t_step = jnp.where(at_rest, w_n * _step_slope(o | s, bgr | bg, bb), 0.0)
         mu = jnp.where(bs & ~bg, mu_floor, mu_grain)
         c = jnp.where(at_rest, mu * n, 0.0)
         c_r = _lindley(d - c, at_rest)
@@ -186,12 +223,12 @@ def force_pass(
         v_next = jnp.where(bgr, v_at, 0.0)
         h_next = jnp.where(bgr, h_at, 0.0)
         to_solid = jnp.where(bgr, 0.0, v_at)
-        out = (n, d, c, c_r, c_l, at_rest, to_solid, edge, jnp.sum(held), mu)
+        out = (n, d, c, c_r, c_l, at_rest, to_solid, edge, jnp.sum(held), mu, t_step)
         return (v_next, h_next), out
 
     init = (jnp.zeros((nx,), dtype), jnp.zeros((nx,), dtype))
     _, outs = jax.lax.scan(row, init, xs)
-    n, d, c, c_r, c_l, at_rest, to_solid, edge, held, mu = jax.tree.map(lambda a: a[::-1], outs)
+    n, d, c, c_r, c_l, at_rest, to_solid, edge, held, mu, t_step = jax.tree.map(lambda a: a[::-1], outs)
     floor = to_solid[0]  # everything the bottom row hands down lands on the floor
     absorbed = jnp.sum(to_solid[1:]) + jnp.sum(edge)
-    return Forces(n, d, c, c_r, c_l, at_rest, floor, absorbed, jnp.sum(held), mu)
+    return Forces(n, d, c, c_r, c_l, at_rest, floor, absorbed, jnp.sum(held), mu, t_step)

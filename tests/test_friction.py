@@ -106,22 +106,23 @@ SWEEP_SCENE = scenes.cylinder(21, 14, margin=42)
 
 
 def test_sim2_direction():
-    """Towards Sim II: wider than Sim I at the measured mu; lower once the floor is slippery.
+    """Towards Sim II: wider and lower than Sim I at the measured mu; wider still on a slippery floor.
 
-    At the measured mu the crest keeps Sim I's height (the core's push is
-    below the floor friction under it, docs/friction-model.md section 7);
-    it sinks for mu_floor = 0.3.
+    At the measured mu the 45-degree flanks of the Moore pile are steeper
+    than atan(mu_grain) = 42 degrees, so their step-edge grains slide
+    (docs/friction-model.md section 6a) and the crest sinks; a floor of
+    mu_floor = 0.2 also lets the base spread.
     """
     keys = ensemble_keys(0, 64)
-    params = {"mu_grain": np.float32([0.9] * 64 + [0.9] * 64), "mu_floor": np.float32([0.43] * 64 + [0.3] * 64)}
+    params = {"mu_grain": np.float32([0.9] * 64 + [0.9] * 64), "mu_floor": np.float32([0.43] * 64 + [0.2] * 64)}
     a = metrics.crest(simulate(SWEEP_SCENE, MOORE, keys=keys).occ)
     res = simulate(SWEEP_SCENE, FRICTION, keys=jnp.tile(keys, 2), params=params)
     assert res.all_settled and res.mass_conserved and not res.edge_hit.any()
     measured, slippery = metrics.crest(res.occ[:64]), metrics.crest(res.occ[64:])
     assert measured["width_mm"]["mean"] > a["width_mm"]["mean"] + 1.5 * 3.5  # 1.5 cells wider
-    assert measured["height_mm"]["mean"] <= a["height_mm"]["mean"]
+    assert measured["height_mm"]["mean"] < a["height_mm"]["mean"] - 1.5 * 3.5  # 1.5 cells lower
     assert slippery["width_mm"]["mean"] > measured["width_mm"]["mean"] + 3.5
-    assert slippery["height_mm"]["mean"] < a["height_mm"]["mean"] - 2.0
+    assert slippery["height_mm"]["mean"] < measured["height_mm"]["mean"]
 
 
 @pytest.mark.parametrize("name,values,fixed", [
@@ -166,9 +167,18 @@ def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
 
 
 def test_tilt_onset_rises_with_mu_for_thick_layers():
-    onsets = [onset_angle(FRICTION, {"mu_grain": 0.9, "mu_floor": m, "mu_wall": 0.43}, layers=2)["onset_deg"]
+    """Base sliding of a thick block; mu_grain is large so its 45-degree ends hold."""
+    onsets = [onset_angle(FRICTION, {"mu_grain": 1e3, "mu_floor": m, "mu_wall": 0.43}, layers=2)["onset_deg"]
               for m in (0.43, 0.6, 0.9)]
     assert onsets[0] < onsets[1] < onsets[2]
+
+
+@pytest.mark.parametrize("layers", [2, 3])
+def test_a_45_degree_step_holds_iff_mu_grain_reaches_tan_45(layers):
+    """Eq. 1 on a step: the block's 45-degree ends slide on the level iff mu_grain < tan(45 deg) = 1."""
+    base = {"mu_floor": 1e3, "mu_wall": 0.43}
+    assert onset_angle(FRICTION, {"mu_grain": 0.95, **base}, layers=layers)["onset_deg"] == 0.0
+    assert onset_angle(FRICTION, {"mu_grain": 1.05, **base}, layers=layers)["onset_deg"] > 0.0
 
 
 def _context(scene, occ, params, key=jax.random.key(0)):

@@ -135,9 +135,13 @@ class FrictionRule(GravityRule):
     Attributes:
       push_k: half-grain geometry constant k (static), see
         :mod:`jaxca.forces`.
+      step_thrust: add the step thrust W tan(beta) of step-edge grains to
+        their push for the Eq. 1 test (docs/friction-model.md section 6a);
+        ``False`` gives the rule without it, for comparison.
     """
 
     push_k: float = PUSH_K
+    step_thrust: bool = True
 
     @property
     def param_names(self):
@@ -155,11 +159,18 @@ class FrictionRule(GravityRule):
         if "tilt_deg" in p:
             th = jnp.deg2rad(p["tilt_deg"])
             weight = (jnp.cos(th), jnp.sin(th))
-        return force_pass(
+        f = force_pass(
             ctx.occ, ctx.solid, p["mu_grain"], p["mu_floor"],
             p["mu_wall"] if ctx.solid is not None else None,
             weight=weight, glued=ctx.glued, k=self.push_k,
         )
+        if self.step_thrust:
+            # Eq. 1 on a step (docs section 6a): the grain's own weight
+            # pushes it down the step with W tan(beta).  A criterion only: a
+            # step that holds carries its grain straight down, so the thrust
+            # is not handed on to the supports.
+            f = f._replace(push=f.push + f.step_thrust)
+        return f
 
     def propose(self, ctx):
         occ = ctx.occ
