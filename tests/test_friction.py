@@ -73,6 +73,7 @@ def test_push_flips_sign_under_mirror(moore_pile, rng):
         np.testing.assert_allclose(np.asarray(g.push), -np.asarray(f.push)[:, ::-1], atol=1e-5)
         np.testing.assert_allclose(np.asarray(g.load), np.asarray(f.load)[:, ::-1], atol=1e-5)
         np.testing.assert_allclose(np.asarray(g.carry_right), np.asarray(f.carry_left)[:, ::-1], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(g.step_thrust), -np.asarray(f.step_thrust)[:, ::-1], atol=1e-6)
 
 
 def test_pushes_point_outward_on_a_pile(moore_pile):
@@ -253,3 +254,18 @@ def test_load_on_a_shelf_is_absorbed_by_the_shelf():
     f = force_pass(jnp.asarray(init), jnp.asarray(solid), 0.9, 0.43, 0.43)
     assert float(f.absorbed) == pytest.approx(6.0, rel=1e-6)
     assert float(f.floor.sum()) == pytest.approx(6.0, rel=1e-6)
+
+
+def test_step_thrust_is_weight_times_step_slope():
+    """tan(beta) = 1/m for a grain at the edge of a terrace of m grains that then drops."""
+    occ = np.zeros((3, 12), bool)
+    occ[0, 1:10] = True  # floor row, x = 1..9
+    occ[1, 2:7] = True  # row 1, x = 2..6
+    occ[2, 3:5] = True  # row 2, x = 3..4
+    f = force_pass(jnp.asarray(occ), None, 0.9, 0.43)
+    t = np.asarray(f.step_thrust)
+    assert t[1, 6] == pytest.approx(1 / 3)  # terrace x = 7..9 below it, then a drop: m = 3
+    assert t[1, 2] == pytest.approx(-1.0)  # terrace x = 1 towards -x: m = 1, the 45-degree flank
+    assert t[2, 4] == pytest.approx(1 / 2) and t[2, 3] == pytest.approx(-1.0)
+    assert np.all(t[0] == 0)  # the floor row stands on the floor, not on a step
+    assert np.all(t[1, 3:6] == 0)  # inner grains: no open side
