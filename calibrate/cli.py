@@ -6,7 +6,7 @@ import json
 import os
 import sys
 
-from calibrate.fit import grid_fit, plot_fit
+from calibrate.fit import grid_fit, plot_fit, score_fit
 from calibrate.targets import Target
 
 
@@ -24,11 +24,17 @@ def build_parser():
     f.add_argument("--target-height-mm", type=float, default=30.0, help="crest height to match (Table 3)")
     f.add_argument("--width-weight", type=float, default=1.0, help="loss weight of the width error")
     f.add_argument("--height-weight", type=float, default=1.0, help="loss weight of the height error")
-    f.add_argument("--method", choices=("grid",), default="grid",
-                   help="grid: gradient-free search on the exact CA")
+    f.add_argument("--method", choices=("grid", "score"), default="grid",
+                   help="grid: gradient-free search on the exact CA; score: Adam on the score-function gradient")
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
     f.add_argument("--points", type=int, default=7, help="grid points per coefficient per round")
-    f.add_argument("--iters", type=int, default=3, help="refinement rounds")
+    f.add_argument("--iters", type=int, default=None, help="refinement rounds (grid, default 3) or Adam steps"
+                   " (score, default 10)")
+    f.add_argument("--lr", type=float, default=0.3, help="score: Adam learning rate (in sigmoid-bounded units)")
+    f.add_argument("--tau-start", type=float, default=0.2, help="score: initial temperature, grain weights")
+    f.add_argument("--tau-end", type=float, default=0.02, help="score: final temperature (geometric annealing)")
+    f.add_argument("--steps", type=int, default=150, help="score: fixed horizon of every stochastic run")
+    f.add_argument("--resume", action="store_true", help="score: continue from --out DIR/checkpoint.npz")
     f.add_argument("--seeds", type=int, default=32, help="ensemble size per evaluation during the search")
     f.add_argument("--validate-seeds", type=int, default=256, help="ensemble size of the final exact check")
     f.add_argument("--seed", type=int, default=0, help="base seed")
@@ -48,8 +54,17 @@ def main(argv=None) -> int:
             raise ValueError(f"seed must be in [0, 2**32), got {args.seed}")
         if args.out:
             os.makedirs(args.out, exist_ok=True)
-        res = grid_fit(target, names, points=args.points, rounds=args.iters, seeds=args.seeds,
-                       validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet)
+        if args.resume and not args.out:
+            raise ValueError("--resume needs --out DIR (the checkpoint lives there)")
+        if args.method == "grid":
+            res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds,
+                           validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet)
+        else:
+            ck = os.path.join(args.out, "checkpoint.npz") if args.out else None
+            res = score_fit(target, names, iters=args.iters or 10, seeds=args.seeds, lr=args.lr,
+                            tau=(args.tau_start, args.tau_end), steps=args.steps,
+                            validate_seeds=args.validate_seeds, seed=args.seed, checkpoint=ck,
+                            resume=args.resume, progress=not args.quiet)
         out = res.to_json()
         out["target"] = {"width_mm": target.width_mm, "height_mm": target.height_mm}
         if args.out:

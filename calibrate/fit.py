@@ -8,6 +8,10 @@ with W, H the crest width and height in mm.
 
 Methods:
 
+* ``score`` -- optax Adam on the score-function gradient of
+  :mod:`calibrate.score` (the exact lattice with random friction decisions
+  at temperature tau, annealed), coefficients bounded by a sigmoid, the
+  gradient clipped, the state checkpointed for ``--resume``;
 * ``grid`` -- the gradient-free baseline: evaluate the exact CA on a grid of
   the fitted coefficients (all points in one compiled ensemble, common random
   numbers), then refine a finer grid around the best point, ``rounds``
@@ -129,9 +133,19 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
             c = best[1][n]
             lo[n], hi[n] = max(BOUNDS[n][0], c - step), min(BOUNDS[n][1], c + step)
     mu = {n: float(best[1][n]) for n in ("mu_grain", "mu_floor", "mu_wall")}
+    exact, final_loss = validate(mu, target, validate_seeds, seed, scene)
+    return FitResult("grid", mu, exact, final_loss, history, rounds, calls + 1, members + validate_seeds,
+                     time.perf_counter() - t0, grid_record)
+
+
+def validate(mu, target, validate_seeds, seed, scene):
+    """The reported result of every fit: the exact CA at ``mu`` on fresh seeds.
+
+    Returns ``(exact, loss)`` where ``exact`` holds ``width_mm`` and
+    ``height_mm`` (``mean``, ``sem``), ``seeds``, ``edge_hit_fraction``,
+    ``settled_fraction`` and ``error_mm`` against the target.
+    """
     check = crest_at([mu], seeds=validate_seeds, seed=seed + 1, scene=scene)
-    calls += 1
-    members += check["members"]
     exact = {
         "width_mm": {"mean": float(check["width_mm"][0]), "sem": float(check["width_sem"][0])},
         "height_mm": {"mean": float(check["height_mm"][0]), "sem": float(check["height_sem"][0])},
@@ -141,9 +155,7 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
         "error_mm": {"width": float(check["width_mm"][0] - target.width_mm),
                      "height": float(check["height_mm"][0] - target.height_mm)},
     }
-    final_loss = float(loss(check["width_mm"][0], check["height_mm"][0], target))
-    return FitResult("grid", mu, exact, final_loss, history, rounds, calls, members,
-                     time.perf_counter() - t0, grid_record)
+    return exact, float(loss(check["width_mm"][0], check["height_mm"][0], target))
 
 
 def plot_fit(result: FitResult, target: Target, path):
@@ -151,7 +163,7 @@ def plot_fit(result: FitResult, target: Target, path):
     from jaxca.plotting import plt
 
     g = result.grid
-    two = len(g["names"]) == 2
+    two = len(g["names"]) == 2 and len(g["axes"]) == 2
     fig, axes = plt.subplots(1, 2 if two else 1, figsize=(11 if two else 5.5, 4.2), constrained_layout=True,
                              squeeze=False)
     ax = axes[0, 0]
@@ -167,10 +179,14 @@ def plot_fit(result: FitResult, target: Target, path):
         ax.set_title("loss landscape, first grid")
         ax = axes[0, 1]
     else:
-        ax.plot(g["axes"][0], g["loss"], "o-")
-        ax.set_xlabel(g["names"][0])
-        ax.set_ylabel("loss")
-        ax = ax.twinx()
+        fig.clf()
+        axes = fig.subplots(1, 2, squeeze=False)
+        axes[0, 0].semilogy(np.arange(1, len(result.loss_history) + 1), result.loss_history, "o-")
+        axes[0, 0].set_xlabel("iteration")
+        axes[0, 0].set_ylabel("loss")
+        axes[0, 0].set_title(f"{result.method} fit")
+        axes[0, 0].grid(alpha=0.3)
+        ax = axes[0, 1]
     w, h = result.exact["width_mm"], result.exact["height_mm"]
     ax.errorbar([w["mean"]], [h["mean"]], xerr=[2 * w["sem"]], yerr=[2 * h["sem"]], fmt="s", color="C1",
                 label=f"exact CA at fit ({result.exact['seeds']} seeds, +-2 sem)")
@@ -183,3 +199,92 @@ def plot_fit(result: FitResult, target: Target, path):
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _to_mu(theta, names):
+    """Bounded coefficients: mu = lo + (hi - lo) sigmoid(theta)."""
+    return {n: BOUNDS[n][0] + (BOUNDS[n][1] - BOUNDS[n][0]) / (1 + np.exp(-float(theta[i])))
+            for i, n in enumerate(names)}
+
+
+def _dmu_dtheta(theta, names):
+    s = 1 / (1 + np.exp(-np.asarray(theta, float)))
+    return np.array([(BOUNDS[n][1] - BOUNDS[n][0]) for n in names]) * s * (1 - s)
+
+
+def _from_mu(mu, names):
+    out = []
+    for n in names:
+        lo, hi = BOUNDS[n]
+        f = np.clip((mu[n] - lo) / (hi - lo), 1e-4, 1 - 1e-4)
+        out.append(np.log(f / (1 - f)))
+    return np.array(out)
+
+
+def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=10, seeds=64,
+              lr=0.3, tau=(0.2, 0.02), steps=150, validate_seeds=256, seed=0, scene=None, checkpoint=None,
+              resume=False, progress=True) -> FitResult:
+    """Gradient fit with the score-function estimator (:mod:`calibrate.score`) and optax Adam.
+
+    The coefficients are bounded by :data:`BOUNDS` through a sigmoid, the
+    gradient is clipped to norm 1, and tau is annealed geometrically from
+    ``tau[0]`` to ``tau[1]`` over the iterations.  ``checkpoint`` (a file
+    path) is written after every iteration; with ``resume`` an interrupted
+    fit carries on from it.
+    """
+    import optax
+
+    from calibrate.exact import default_scene
+    from calibrate.score import score_gradient
+
+    names = tuple(names)
+    _check_names(names)
+    for n, v in {"iters": iters, "seeds": seeds, "validate_seeds": validate_seeds, "steps": steps}.items():
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (2 if n == "seeds" else 1):
+            raise ValueError(f"{n} must be an integer >= {2 if n == 'seeds' else 1}, got {v!r}")
+    if not (np.all(np.isfinite(tau)) and min(tau) > 0):
+        raise ValueError(f"tau must be two positive numbers, got {tau}")
+    if not (np.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr must be finite and > 0, got {lr}")
+    scene = scene or default_scene()
+    base = dict(MEASURED_MU, **(start or {}))
+    for k, v in base.items():
+        check_mu(k, v)
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
+    theta = _from_mu(base, names).astype(np.float32)
+    state = opt.init(theta)
+    history, first = [], 0
+    if resume and checkpoint is not None:
+        import os
+
+        if os.path.exists(checkpoint):
+            with np.load(checkpoint) as ck:
+                theta = ck["theta"]
+                leaves, treedef = __import__("jax").tree_util.tree_flatten(state)
+                state = treedef.unflatten([ck[f"s{i}"] for i in range(len(leaves))])
+                history, first = ck["history"].tolist(), int(ck["iteration"])
+    t0 = time.perf_counter()
+    taus = np.geomspace(tau[0], tau[1], iters)
+    for k in range(first, iters):
+        mu = dict(base, **_to_mu(theta, names))
+        r = score_gradient(scene, {**mu, "tau": float(taus[k])}, target=target, seeds=seeds, seed=seed + 7919 * k,
+                           steps=steps)
+        g = np.array([r["grad"][n] for n in names]) * _dmu_dtheta(theta, names)
+        g = np.where(np.isfinite(g), g, 0.0).astype(np.float32)
+        updates, state = opt.update(g, state, theta)
+        theta = np.asarray(optax.apply_updates(theta, updates))
+        history.append(float(r["loss"]))
+        if progress:
+            mu_txt = ", ".join(f"{n}={mu[n]:.4f}" for n in names)
+            print(f"iter {k + 1}/{iters}: loss {r['loss']:.5f} (stochastic crest {r['width_mm']:.1f} x"
+                  f" {r['height_mm']:.1f} mm) at {mu_txt}, tau {taus[k]:.3g}, {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr)
+        if checkpoint is not None:
+            leaves = __import__("jax").tree_util.tree_leaves(state)
+            np.savez(checkpoint, theta=theta, history=np.asarray(history), iteration=k + 1,
+                     **{f"s{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+    mu = {n: float(v) for n, v in dict(base, **_to_mu(theta, names)).items()}
+    exact, final_loss = validate(mu, target, validate_seeds, seed, scene)
+    return FitResult("score", mu, exact, final_loss, history, iters, iters - first + 1,
+                     (iters - first) * seeds + validate_seeds, time.perf_counter() - t0,
+                     {"names": list(names), "axes": [], "loss": []})

@@ -183,29 +183,42 @@ def make_schedule_done(scene: Scene):
     return lambda t, params: params["lift_speed"] * t.astype(jnp.float32) >= top
 
 
-def make_step(scene: Scene, rule: GravityRule):
+def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
     """Build the pure one-step update of ``rule`` on ``scene``.
 
     Returns:
       ``step(state, key, params) -> state`` for one lattice; ``params`` is a
       dict of scalar arrays named by ``scene.param_names + rule.param_names``.
-      ``vmap`` it over keys (an ensemble) and over params (a sweep).
+      ``vmap`` it over keys (an ensemble) and over params (a sweep).  With
+      ``with_aux`` the step returns ``(state, aux)``, the rule's proposal
+      by-products (the score-function estimator reads its log-probabilities).
+
+    A rule with ``extra_bits > 0`` gets that many more random bits per cell
+    in a plane of their own, after all others (``Context.extra``), so the
+    bits of every other field are unchanged.
     """
     _check_shape(scene, rule)
     solid_at = make_solid_fn(scene)
     planes, coin_spec, prio_spec = bit_layout(rule.coin_bits, rule.ranks)
+    extra_spec = None
+    if getattr(rule, "extra_bits", 0):
+        extra_spec = (planes, 0, rule.extra_bits)
+        planes += 1
     glued = None if scene.glued is None else jnp.asarray(scene.glued)
 
-    def step(state: State, key, params) -> State:
+    def step(state: State, key, params):
         occ, t = state
         bits = step_bits(key, t, occ.shape, planes)
         solid = solid_at(t, params)
         blocked = occ if solid is None else occ | solid
-        ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued)
+        extra = None if extra_spec is None else bit_field(bits, extra_spec)
+        ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued,
+                      extra)
         choice, aux = rule.propose(ctx)
         prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
         movers = rule.followers(ctx, aux, accept(choice, rule.moves, rule.ranks, prio))
-        return State(commit(occ, movers, rule.moves), t + 1)
+        new = State(commit(occ, movers, rule.moves), t + 1)
+        return (new, aux) if with_aux else new
 
     return step
 

@@ -43,8 +43,28 @@ def test_synthetic_recovery_within_one_cell():
     (["--target-height-mm", "nan"], "height_mm"),
     (["--seeds", "0"], "seeds"),
     (["--points", "1"], "points"),
+    (["--method", "score", "--resume"], "--resume needs --out"),
+    (["--method", "score", "--lr", "-1"], "lr"),
+    (["--method", "score", "--tau-start", "0"], "tau"),
+    (["--method", "score", "--seeds", "1"], "seeds"),
 ])
 def test_cli_bad_input(argv, msg, capsys):
     assert main(["fit", "--quiet", *argv]) == 2
     err = capsys.readouterr().err
     assert msg in err and len(err.strip().splitlines()) == 1
+
+
+def test_score_fit_moves_towards_the_target_and_resumes(tmp_path):
+    """Two Adam steps on the score gradient, then a resumed third; the fit is checked on the exact CA."""
+    from calibrate.fit import score_fit
+
+    target = Target(150.0, 30.0, 1.0, 0.0)  # the small pile is far narrower: mu_floor must fall
+    ck = tmp_path / "ck.npz"
+    kw = dict(names=("mu_floor",), seeds=8, steps=60, validate_seeds=16, scene=SMALL, checkpoint=str(ck),
+              progress=False, lr=0.5)
+    a = score_fit(target, iters=2, **kw)
+    assert ck.exists() and len(a.loss_history) == 2
+    assert a.mu["mu_floor"] < 0.43  # moved the right way from the measured value
+    b = score_fit(target, iters=3, resume=True, **kw)
+    assert len(b.loss_history) == 3 and b.loss_history[:2] == a.loss_history
+    assert np.isfinite(b.exact["width_mm"]["mean"]) and b.exact["seeds"] == 16

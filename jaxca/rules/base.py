@@ -27,6 +27,8 @@ class Context(NamedTuple):
       params: dict of traced scalar parameters.
       glued: bool ``shape`` solid cells that are glued grains (friction
         with mu_grain), or ``None``.
+      extra: uint32 ``shape`` random bits of rules with ``extra_bits > 0``
+        (the stochastic friction rule), else ``None``.
     """
 
     occ: jnp.ndarray
@@ -35,6 +37,7 @@ class Context(NamedTuple):
     coin: jnp.ndarray
     params: dict
     glued: Optional[jnp.ndarray] = None
+    extra: Optional[jnp.ndarray] = None
 
 
 @dataclass(frozen=True)

@@ -87,6 +87,33 @@ def _segmented_cummin(values, start):
     return jax.lax.associative_scan(combine, (start, values), axis=values.ndim - 1)[1]
 
 
+def _chains(excess, pushed, vacant_next):
+    """Prefix sums of the pushed chains along the last axis (see :func:`_sliding_bodies`).
+
+    Returns ``(end, q, p_end, head_ok)`` per cell: the index of the last cell
+    of its run; ``q = min(0, min_{s <= k < x} P(k))``; ``P`` at the run's
+    end; and whether the run ends next to a vacant cell.
+    """
+    nx = excess.shape[-1]
+    idx = jnp.arange(nx)
+    prev = jnp.concatenate([jnp.zeros_like(pushed[..., :1]), pushed[..., :-1]], axis=-1)
+    start = pushed & ~prev
+    a = jnp.where(pushed, excess, 0.0)
+    csum = jnp.cumsum(a, axis=-1)
+    run_start = jax.lax.cummax(jnp.where(start, idx, 0), axis=a.ndim - 1)
+    csum_before = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum[..., :-1]], axis=-1)
+    p = csum - jnp.take_along_axis(csum_before, run_start, axis=-1)
+    m = _segmented_cummin(p, start)  # min_{s <= k <= x} P(k)
+    m_before = jnp.concatenate([jnp.zeros_like(m[..., :1]), m[..., :-1]], axis=-1)
+    q = jnp.where(start, 0.0, jnp.minimum(m_before, 0.0))
+    nxt = jnp.concatenate([pushed[..., 1:], jnp.zeros_like(pushed[..., :1])], -1)
+    last = jnp.where(pushed & ~nxt, idx, nx - 1)
+    end = jax.lax.cummin(jnp.where(pushed, last, nx - 1), axis=a.ndim - 1, reverse=True)
+    p_end = jnp.take_along_axis(p, end, axis=-1)
+    head_ok = jnp.take_along_axis(pushed & vacant_next, end, axis=-1)
+    return end, q, p_end, head_ok
+
+
 def _sliding_bodies(excess, pushed, vacant_next, load):
     """Trains moving towards +x along the last axis (Eq. 1 applied to a body).
 
@@ -106,26 +133,33 @@ def _sliding_bodies(excess, pushed, vacant_next, load):
     Returns ``(end, member)``: the index of each cell's run end, and whether
     the cell belongs to a sliding body.
     """
-    nx = excess.shape[-1]
-    idx = jnp.arange(nx)
-    prev = jnp.concatenate([jnp.zeros_like(pushed[..., :1]), pushed[..., :-1]], axis=-1)
-    start = pushed & ~prev
-    a = jnp.where(pushed, excess, 0.0)
-    csum = jnp.cumsum(a, axis=-1)
-    run_start = jax.lax.cummax(jnp.where(start, idx, 0), axis=a.ndim - 1)
-    csum_before = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum[..., :-1]], axis=-1)
-    p = csum - jnp.take_along_axis(csum_before, run_start, axis=-1)
-    m = _segmented_cummin(p, start)  # min_{s <= k <= x} P(k)
-    m_before = jnp.concatenate([jnp.zeros_like(m[..., :1]), m[..., :-1]], axis=-1)
-    q = jnp.where(start, 0.0, jnp.minimum(m_before, 0.0))  # min(0, min_{s <= k < x} P(k))
-    # ``end``: the last cell of the run each member belongs to.
-    last = jnp.where(pushed & ~jnp.concatenate([pushed[..., 1:], jnp.zeros_like(pushed[..., :1])], -1), idx, nx - 1)
-    end = jax.lax.cummin(jnp.where(pushed, last, nx - 1), axis=a.ndim - 1, reverse=True)
-    p_end = jnp.take_along_axis(p, end, axis=-1)
+    end, q, p_end, head_ok = _chains(excess, pushed, vacant_next)
     tol = CARRY_TOL * (1.0 + jnp.take_along_axis(load, end, axis=-1))
-    head_ok = jnp.take_along_axis(pushed & vacant_next, end, axis=-1)
-    member = pushed & head_ok & (q < p_end - tol)
-    return end, member
+    return end, pushed & head_ok & (q < p_end - tol)
+
+
+def _random_bodies(excess, pushed, vacant_next, load, uniform, tau):
+    """The stochastic version: each chain's body slides with probability sigmoid(E / tau).
+
+    ``E = P(b) - q(b) - tol`` is the chain's largest end-part excess (the
+    Lindley carry at its head) less the exact rule's tolerance.  When it
+    slides, the body is the exact rule's (the longest end part with total
+    excess > tol) or, if there is none, the shortest end part with the
+    largest excess.  Returns ``(end, member, logp)`` with ``logp`` the
+    log-probability of the row's decisions (summed over heads).
+    """
+    nx = excess.shape[-1]
+    end, q, p_end, head_ok = _chains(excess, pushed, vacant_next)
+    tol = CARRY_TOL * (1.0 + jnp.take_along_axis(load, end, axis=-1))
+    q_end = jnp.take_along_axis(q, end, axis=-1)
+    e = p_end - q_end - tol
+    z = e / tau
+    fire = jnp.take_along_axis(uniform, end, axis=-1) < jax.nn.sigmoid(z)
+    body = jnp.where(e > 0, q < p_end - tol, q <= q_end)
+    member = pushed & head_ok & fire & body
+    is_head = pushed & head_ok & (end == jnp.arange(nx))
+    lp = jnp.where(jax.lax.stop_gradient(fire), jax.nn.log_sigmoid(z), jax.nn.log_sigmoid(-z))
+    return end, member, jnp.sum(jnp.where(is_head, lp, 0.0))
 
 
 @dataclass(frozen=True)
@@ -183,10 +217,7 @@ class FrictionRule(GravityRule):
         # total push exceeds its total friction.
         push_r = f.at_rest & ((f.carry_right > 0) | (f.push > 0))
         push_l = f.at_rest & ((f.carry_left > 0) | (f.push < 0))
-        end_r, in_r = _sliding_bodies(f.push - f.resist, push_r, vacant_right, f.load)
-        # Leftward bodies: the same along a flipped row.
-        end_l, in_l = _sliding_bodies((-f.push - f.resist)[:, ::-1], push_l[:, ::-1], vacant_left[:, ::-1],
-                                      f.load[:, ::-1])
+        end_r, in_r, end_l, in_l, logp = self.bodies(ctx, f, push_r, push_l, vacant_right, vacant_left)
         squeezed = in_r & in_l[:, ::-1]
         # A train with a squeezed grain is cancelled: count squeezed grains per train.
         ok_r = _no_squeezed(in_r, end_r, squeezed)
@@ -194,11 +225,18 @@ class FrictionRule(GravityRule):
         head_r = in_r & (end_r == jnp.arange(occ.shape[1])) & ok_r
         head_l = (in_l & (end_l == jnp.arange(occ.shape[1])) & ok_l)[:, ::-1]
         choice = jnp.where(gravity > 0, gravity, jnp.where(head_r, SLIDE_RIGHT, jnp.where(head_l, SLIDE_LEFT, 0)))
-        aux = (in_r & ok_r, end_r, (in_l & ok_l), end_l, f.contact_mu)
+        aux = (in_r & ok_r, end_r, (in_l & ok_l), end_l, f.contact_mu, logp)
         return choice.astype(jnp.int8), aux
 
+    def bodies(self, ctx, f, push_r, push_l, vacant_right, vacant_left):
+        """Sliding bodies towards +x and -x (the -x ones on flipped rows); exact Eq. 1."""
+        end_r, in_r = _sliding_bodies(f.push - f.resist, push_r, vacant_right, f.load)
+        end_l, in_l = _sliding_bodies((-f.push - f.resist)[:, ::-1], push_l[:, ::-1], vacant_left[:, ::-1],
+                                      f.load[:, ::-1])
+        return end_r, in_r, end_l, in_l, jnp.zeros((), f.load.dtype)
+
     def followers(self, ctx, aux, accepted):
-        in_r, end_r, in_l, end_l, contact_mu = aux
+        in_r, end_r, in_l, end_l, contact_mu, _ = aux
         go_r = in_r & jnp.take_along_axis(accepted[SLIDE_RIGHT - 1], end_r, axis=-1)
         acc_l = accepted[SLIDE_LEFT - 1][:, ::-1]
         go_l = (in_l & jnp.take_along_axis(acc_l, end_l, axis=-1))[:, ::-1]
@@ -293,8 +331,52 @@ def _no_squeezed(in_train, end, squeezed):
     return jnp.take_along_axis(counts, end, axis=-1) == 0
 
 
+@dataclass(frozen=True)
+class StochasticFrictionRule(FrictionRule):
+    """The friction rule with random slide decisions (the score-function twin).
+
+    Each pushed chain's body slides with probability sigmoid(E / tau), E its
+    largest end-part excess over friction (see :func:`_random_bodies`);
+    everything else (gravity, acceptance, carried stacks) is the exact rule.
+    As tau -> 0 it becomes :data:`FRICTION`.  The step's ``aux[-1]`` is the
+    log-probability of its decisions, differentiable in mu (and tau).
+    Traced parameter ``tau`` (grain weights) joins the three mu.
+    """
+
+    extra_bits: int = 16
+
+    @property
+    def param_names(self):
+        return ("mu_grain", "mu_floor", "mu_wall", "tau")
+
+    def default_params(self):
+        return dict(MEASURED_MU, tau=0.1)
+
+    def check_param(self, name, value):
+        if name == "tau":
+            v = np.asarray(value, dtype=float)
+            if not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ValueError(f"tau must be finite and > 0, got {value}")
+        else:
+            check_mu(name, value)
+
+    def bodies(self, ctx, f, push_r, push_l, vacant_right, vacant_left):
+        u = (ctx.extra.astype(jnp.float32) + 0.5) / float(1 << self.extra_bits)
+        tau = ctx.params["tau"]
+        end_r, in_r, lp_r = _random_bodies(f.push - f.resist, push_r, vacant_right, f.load, u, tau)
+        end_l, in_l, lp_l = _random_bodies((-f.push - f.resist)[:, ::-1], push_l[:, ::-1], vacant_left[:, ::-1],
+                                           f.load[:, ::-1], u[:, ::-1], tau)
+        return end_r, in_r, end_l, in_l, lp_r + lp_l
+
+
 FRICTION = FrictionRule(
     name="friction",
     moves=((-1, 0), (-1, -1), (-1, 1), (0, 1), (0, -1)),
     ranks=(0, 1, 1, 2, 2),
+)
+
+STOCHASTIC_FRICTION = StochasticFrictionRule(
+    name="friction-stochastic",
+    moves=FRICTION.moves,
+    ranks=FRICTION.ranks,
 )

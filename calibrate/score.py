@@ -1,0 +1,104 @@
+"""The score-function (REINFORCE) gradient of the ensemble-mean crest loss.
+
+The lattice stays binary and exact; only the friction decisions are random:
+each pushed chain's body slides with probability sigmoid(E / tau)
+(:class:`jaxca.rules.friction.StochasticFrictionRule`).  For the ensemble
+means W = E[w], H = E[h] of the crest width and height after ``steps``
+steps, the score-function identity gives, per coefficient theta::
+
+    dE[w]/dtheta = E[(w - b) d log pi / dtheta]
+
+with ``log pi`` the summed log-probability of all decisions of a run and
+``b`` a leave-one-out baseline (the mean of the other members).  This is
+unbiased for the smoothed model at temperature tau, whatever the bias of the
+mean-field relaxation.  The loss gradient is the chain rule
+``dL/dtheta = dL/dW dW/dtheta + dL/dH dH/dtheta``.
+
+Runs are vmapped over seeds; the scan over steps is ``jax.checkpoint``-ed.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calibrate.targets import EXPERIMENT, Target
+from jaxca.engine import State, ensemble_keys, make_step, resolve_params
+from jaxca.lattice import CELL_MM
+from jaxca.rules.friction import STOCHASTIC_FRICTION
+
+
+def _crest_cells(occ):
+    """(width, height) in cells of one binary lattice, as floats (traceable)."""
+    nz, nx = occ.shape
+    idx = jnp.arange(nx)
+    foot = occ[0]
+    lo = jnp.min(jnp.where(foot, idx, nx))
+    hi = jnp.max(jnp.where(foot, idx, -1))
+    width = jnp.where(hi >= lo, hi - lo + 1, 0)
+    height = jnp.max(jnp.where(occ, jnp.arange(1, nz + 1)[:, None], 0))
+    return width.astype(jnp.float32), height.astype(jnp.float32)
+
+
+@functools.lru_cache(maxsize=16)
+def _estimator(scene, steps: int):
+    step = make_step(scene, STOCHASTIC_FRICTION, with_aux=True)
+    occ0 = jnp.asarray(scene.init)
+
+    def member(key, theta):
+        @jax.checkpoint
+        def body(state, _):
+            new, aux = step(state, key, theta)
+            return new, aux[-1]
+
+        final, logps = jax.lax.scan(body, State(occ0, jnp.int32(0)), None, length=steps)
+        w, h = _crest_cells(final.occ)
+        return w * CELL_MM, h * CELL_MM, jnp.sum(logps)
+
+    def surrogate(theta, keys, tw, th, ww, wh):
+        w, h, lp = jax.vmap(member, in_axes=(0, None))(keys, theta)
+        n = w.shape[0]
+        bw = (jnp.sum(w) - w) / (n - 1)
+        bh = (jnp.sum(h) - h) / (n - 1)
+        sw = jax.lax.stop_gradient(w - bw) * lp  # per-member score terms
+        sh = jax.lax.stop_gradient(h - bh) * lp
+        W, H = jnp.mean(w), jnp.mean(h)
+        dl_dw = 2 * ww * (W - tw) / tw**2
+        dl_dh = 2 * wh * (H - th) / th**2
+        per_member = dl_dw * sw + dl_dh * sh
+        return jnp.mean(per_member), (W, H, w, h)
+
+    def value_and_grads(theta, keys, tw, th, ww, wh):
+        # Gradient of the mean surrogate and, for the error bar, of every member's term.
+        (_, aux), g = jax.value_and_grad(surrogate, has_aux=True)(theta, keys, tw, th, ww, wh)
+        return g, aux
+
+    return jax.jit(value_and_grads)
+
+
+def score_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=256, seed=0, steps=150):
+    """Estimate d(loss of the ensemble-mean crest)/d(params).
+
+    Args:
+      scene: the cylinder scene (static).
+      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (scalars).
+      seeds: ensemble size (>= 2, for the leave-one-out baseline).
+      steps: fixed horizon of every run (static).
+
+    Returns:
+      ``{"grad": {name: value}, "width_mm", "height_mm", "loss"}``, the
+      crest figures being the ensemble means of the stochastic model.
+    """
+    if seeds < 2:
+        raise ValueError(f"the score-function estimator needs >= 2 seeds, got {seeds}")
+    p = resolve_params(scene, STOCHASTIC_FRICTION, params, 1)
+    theta = {k: v[0] for k, v in p.items()}
+    keys = ensemble_keys(seed, seeds)
+    g, (W, H, _, _) = _estimator(scene, int(steps))(
+        theta, keys, target.width_mm, target.height_mm, target.width_weight, target.height_weight)
+    W, H = float(W), float(H)
+    loss = target.width_weight * ((W - target.width_mm) / target.width_mm) ** 2 \
+        + target.height_weight * ((H - target.height_mm) / target.height_mm) ** 2
+    return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss}
