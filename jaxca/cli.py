@@ -15,9 +15,26 @@ from jaxca.rules.friction import MEASURED_MU, check_mu
 from jaxca.tilt import onset_angle
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
+    """An argparse parser whose errors are one line and exit status 2."""
+
     def error(self, message):  # one line, no usage dump
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def run_main(parser, argv, job, render) -> int:
+    """Parse, run ``job(args) -> dict``, print JSON (``--json``) or ``render(args, out)``.
+
+    A ``ValueError`` or ``OSError`` becomes a one-line message and exit 2.
+    """
+    args = parser.parse_args(argv)
+    try:
+        out = job(args)
+    except (ValueError, OSError) as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=2) if args.json else render(args, out))
+    return 0
 
 
 def _nonneg_int(s):
@@ -42,8 +59,8 @@ def _pos_int(s):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m jaxca", description="Granular flow cellular automata (exact CA).")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = OneLineParser(prog="python -m jaxca", description="Granular flow cellular automata (exact CA).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     s = sub.add_parser("simulate", help="run an ensemble of the exact CA and report the crest",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--scene", choices=sorted(scenes.SCENES), default="cylinder",
@@ -272,15 +289,8 @@ def _text(out: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        out = run_sweep(args) if args.command == "sweep" else run_simulate(args)
-    except (ValueError, OSError) as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(out, indent=2))
-    else:
-        print(_sweep_text(out) if args.command == "sweep" else _text(out))
-    return 0
+    return run_main(
+        build_parser(), argv,
+        lambda a: run_sweep(a) if a.command == "sweep" else run_simulate(a),
+        lambda a, out: _sweep_text(out) if a.command == "sweep" else _text(out),
+    )
