@@ -25,9 +25,9 @@ def build_parser():
     f.add_argument("--points", type=int, default=7, help="grid points per coefficient per round")
     f.add_argument("--iters", type=int, default=None, help="refinement rounds (grid, default 3) or Adam steps"
                    " (score, default 10)")
-    f.add_argument("--lr", type=float, default=0.3, help="score: Adam learning rate (in sigmoid-bounded units)")
-    f.add_argument("--tau-start", type=float, default=0.2, help="score: initial temperature, grain weights")
-    f.add_argument("--tau-end", type=float, default=0.02, help="score: final temperature (geometric annealing)")
+    f.add_argument("--lr", type=float, default=0.1, help="score: Adam learning rate (in sigmoid-bounded units)")
+    f.add_argument("--tau-start", type=float, default=0.05, help="score: initial temperature, grain weights")
+    f.add_argument("--tau-end", type=float, default=0.01, help="score: final temperature (geometric annealing)")
     f.add_argument("--steps", type=int, default=150, help="score: fixed horizon of every stochastic run")
     f.add_argument("--resume", action="store_true", help="score: continue from --out DIR/checkpoint.npz")
     f.add_argument("--seeds", type=int, default=32, help="ensemble size per evaluation during the search")

@@ -222,7 +222,7 @@ def _from_mu(mu, names):
 
 
 def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=10, seeds=64,
-              lr=0.3, tau=(0.2, 0.02), steps=150, validate_seeds=256, seed=0, scene=None, checkpoint=None,
+              lr=0.1, tau=(0.05, 0.01), steps=150, validate_seeds=256, seed=0, scene=None, checkpoint=None,
               resume=False, progress=True) -> FitResult:
     """Gradient fit with the score-function estimator (:mod:`calibrate.score`) and optax Adam.
 
