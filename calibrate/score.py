@@ -22,7 +22,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params

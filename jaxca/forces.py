@@ -60,7 +60,7 @@ with an associative (max-plus) scan along each row.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -184,8 +184,6 @@ def force_pass(
     def row(carry, x):
         v_in, h_in = carry
         o, s, bb, bs, bg, bgr = x
-        left_blocked = _shift_x(o | s, -1, True)
-        right_blocked = _shift_x(o | s, 1, True)
         dl = _shift_x(bb, -1, True)
         dr = _shift_x(bb, 1, True)
         at_rest = o & bb & dl & dr

@@ -1,5 +1,4 @@
 """The gradient-free baseline fit, judged on the exact CA (small scene to keep CI fast)."""
-import json
 
 import numpy as np
 import pytest

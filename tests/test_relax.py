@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxca import metrics, relax, scenes, simulate
-from jaxca.engine import State, ensemble_keys, make_step
+from jaxca.engine import State, make_step
 from jaxca.rules import MOORE
 
 relaxed_step = jax.jit(relax.moore_step)
