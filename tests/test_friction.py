@@ -208,7 +208,7 @@ def test_every_sliding_body_is_pushed_harder_than_its_friction(moore_pile, mu_fl
 
     for occ in moore_pile:
         aux, f = propose(jnp.asarray(occ))
-        in_r, end_r, in_l, end_l, _ = aux
+        in_r, end_r, in_l, end_l = aux[:4]
         ex_r = np.asarray(f.push - f.resist)
         ex_l = np.asarray(-f.push - f.resist)[:, ::-1]
         for members, ends, ex in ((np.asarray(in_r), np.asarray(end_r), ex_r),
