@@ -269,3 +269,30 @@ def test_step_thrust_is_weight_times_step_slope():
     assert t[2, 4] == pytest.approx(1 / 2) and t[2, 3] == pytest.approx(-1.0)
     assert np.all(t[0] == 0)  # the floor row stands on the floor, not on a step
     assert np.all(t[1, 3:6] == 0)  # inner grains: no open side
+
+
+def _count_eqns(jaxpr):
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += 1
+        for v in eqn.params.values():  # nested scans, while loops, checkpoints
+            inner = getattr(v, "jaxpr", None)
+            if inner is not None and hasattr(inner, "eqns"):
+                n += _count_eqns(inner)
+    return n
+
+
+def test_scene_without_walls_compiles_no_wall_term():
+    """mu_wall is read only where the scene has solid cells: the no-wall step ignores it."""
+    params = {"mu_grain": jnp.float32(0.9), "mu_floor": jnp.float32(0.43), "mu_wall": jnp.float32(0.43)}
+    key = jax.random.key(0)
+    open_scene = scenes.cylinder(9, 6, margin=5)
+    walled = scenes.Scene("walled", open_scene.init, np.zeros((6, 19), bool) | (np.arange(19) == 0))
+    j_open = jax.make_jaxpr(engine.make_step(open_scene, FRICTION))(
+        engine.State(jnp.asarray(open_scene.init), jnp.int32(0)), key, params)
+    j_wall = jax.make_jaxpr(engine.make_step(walled, FRICTION))(
+        engine.State(jnp.asarray(walled.init), jnp.int32(0)), key, params)
+    mu_wall_open = j_open.jaxpr.invars[-1]  # params flatten in key order: mu_floor, mu_grain, mu_wall
+    used = {v for eqn in j_open.jaxpr.eqns for v in eqn.invars if not hasattr(v, "val")}
+    assert mu_wall_open not in used
+    assert _count_eqns(j_open.jaxpr) < _count_eqns(j_wall.jaxpr)
