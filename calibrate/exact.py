@@ -8,16 +8,10 @@ candidate).
 """
 from __future__ import annotations
 
-import time
-
-import jax.numpy as jnp
-import numpy as np
-
-from jaxca import metrics, scenes
-from jaxca.engine import ensemble_keys, simulate
-from jaxca.lattice import CELL_MM
+from jaxca import scenes
 from jaxca.rules import FRICTION
 from jaxca.rules.friction import MEASURED_MU
+from jaxca.sweeps import ensemble_crests
 
 
 def default_scene():
@@ -39,22 +33,5 @@ def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000):
       (fraction), and ``steps``, ``wall_s``, ``members``.
     """
     scene = scene or default_scene()
-    k = len(mus)
-    if k == 0:
-        raise ValueError("no parameter sets to evaluate")
-    params = {name: np.repeat(np.asarray([float(m.get(name, MEASURED_MU[name])) for m in mus], np.float32), seeds)
-              for name in FRICTION.param_names}
-    keys = jnp.tile(ensemble_keys(seed, seeds), k)
-    t0 = time.perf_counter()
-    res = simulate(scene, FRICTION, keys=keys, params=params, max_steps=max_steps)
-    occ = metrics.crop(res.occ, scene.region)
-    w = metrics.crest_width_cells(occ).reshape(k, seeds) * CELL_MM
-    h = metrics.crest_height_cells(occ).reshape(k, seeds) * CELL_MM
-    sem = (lambda a: a.std(axis=1, ddof=1) / np.sqrt(seeds)) if seeds > 1 else (lambda a: np.zeros(k))
-    return {
-        "width_mm": w.mean(axis=1), "height_mm": h.mean(axis=1),
-        "width_sem": sem(w), "height_sem": sem(h),
-        "edge_hit": res.edge_hit.reshape(k, seeds).mean(axis=1),
-        "settled": res.settled.reshape(k, seeds).mean(axis=1),
-        "steps": res.steps, "wall_s": time.perf_counter() - t0, "members": k * seeds,
-    }
+    params = {name: [float(m.get(name, MEASURED_MU[name])) for m in mus] for name in FRICTION.param_names}
+    return ensemble_crests(scene, FRICTION, params, len(mus), seeds=seeds, seed=seed, max_steps=max_steps)

@@ -14,6 +14,36 @@ from jaxca.engine import ensemble_keys, simulate
 from jaxca.lattice import CELL_MM
 
 
+def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000, progress=False) -> dict:
+    """Crest statistics of ``k`` parameter sets in one compiled ensemble.
+
+    Args:
+      params: ``{name: (k,) values or a scalar}``; every set runs on the same
+        ``seeds`` keys (common random numbers).
+
+    Returns:
+      numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means),
+      ``width_sem``, ``height_sem``, ``edge_hit`` and ``settled`` (fractions);
+      plus ``steps``, ``wall_s``, ``members``.
+    """
+    if k < 1:
+        raise ValueError("no parameter sets to evaluate")
+    keys = jnp.tile(ensemble_keys(seed, seeds), k)
+    per_member = {n: np.repeat(np.broadcast_to(np.asarray(v, np.float32), (k,)), seeds) for n, v in params.items()}
+    res = simulate(scene, rule, keys=keys, params=per_member, max_steps=max_steps, progress=progress)
+    occ = metrics.crop(res.occ, scene.region)
+    w = metrics.crest_width_cells(occ).reshape(k, seeds) * CELL_MM
+    h = metrics.crest_height_cells(occ).reshape(k, seeds) * CELL_MM
+    sem = (lambda a: a.std(axis=1, ddof=1) / np.sqrt(seeds)) if seeds > 1 else (lambda a: np.zeros(k))
+    return {
+        "width_mm": w.mean(axis=1), "height_mm": h.mean(axis=1),
+        "width_sem": sem(w), "height_sem": sem(h),
+        "edge_hit": res.edge_hit.reshape(k, seeds).mean(axis=1),
+        "settled": res.settled.reshape(k, seeds).mean(axis=1),
+        "steps": res.steps, "wall_s": res.wall_s, "members": k * seeds,
+    }
+
+
 def sweep(scene, rule, name, values, *, seeds=64, seed=0, fixed=None, max_steps=3000, progress=False) -> dict:
     """Run ``rule`` on ``scene`` for every value of parameter ``name``.
 
@@ -24,24 +54,18 @@ def sweep(scene, rule, name, values, *, seeds=64, seed=0, fixed=None, max_steps=
     values = np.asarray(values, np.float32).ravel()
     if values.size == 0:
         raise ValueError("a sweep needs at least one value")
-    keys = jnp.tile(ensemble_keys(seed, seeds), values.size)
-    params = dict(fixed or {})
-    params[name] = np.repeat(values, seeds)
-    res = simulate(scene, rule, keys=keys, params=params, max_steps=max_steps, progress=progress)
-    occ = metrics.crop(res.occ, scene.region)
-    w = metrics.crest_width_cells(occ).reshape(values.size, seeds) * CELL_MM
-    h = metrics.crest_height_cells(occ).reshape(values.size, seeds) * CELL_MM
-    sem = lambda a: (a.std(axis=1, ddof=1) / np.sqrt(seeds)).tolist() if seeds > 1 else [0.0] * values.size
+    ev = ensemble_crests(scene, rule, {**(fixed or {}), name: values}, values.size, seeds=seeds, seed=seed,
+                         max_steps=max_steps, progress=progress)
     return {
         "param": name,
         "values": values.tolist(),
         "seeds": seeds,
-        "width_mm": {"mean": w.mean(axis=1).tolist(), "sem": sem(w)},
-        "height_mm": {"mean": h.mean(axis=1).tolist(), "sem": sem(h)},
-        "edge_hit_fraction": res.edge_hit.reshape(values.size, seeds).mean(axis=1).tolist(),
-        "settled_fraction": res.settled.reshape(values.size, seeds).mean(axis=1).tolist(),
-        "steps": res.steps,
-        "wall_s": res.wall_s,
+        "width_mm": {"mean": ev["width_mm"].tolist(), "sem": ev["width_sem"].tolist()},
+        "height_mm": {"mean": ev["height_mm"].tolist(), "sem": ev["height_sem"].tolist()},
+        "edge_hit_fraction": ev["edge_hit"].tolist(),
+        "settled_fraction": ev["settled"].tolist(),
+        "steps": ev["steps"],
+        "wall_s": ev["wall_s"],
     }
 
 
