@@ -1,5 +1,5 @@
 # Two commands set up everything (see README.md):
-#   make run    -- create .venv, install jaxca, run the main job on its defaults
+#   make run    -- create .venv, install jaxca, run the main job (the calibration fit) on its defaults
 #   make test   -- create .venv, install jaxca with test extras, run the test suite
 PYTHON ?= python3
 VENV ?= .venv
@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 run: $(VENV)/.installed
-	$(PY) -m jaxca simulate
+	$(PY) -m calibrate fit --out out/fit
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

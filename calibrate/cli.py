@@ -4,10 +4,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
-from calibrate.fit import grid_fit, plot_fit, score_fit
+import numpy as np
+
+from calibrate.fit import cma_fit, grid_fit, plot_fit, relaxed_fit, score_fit
 from calibrate.targets import Target
 from jaxca.cli import OneLineParser, run_main
+
+
+def _common_flags(sp, out_help):
+    """--seed, --json, --out and --quiet, shared by the subcommands."""
+    sp.add_argument("--seed", type=int, default=0, help="base seed")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+    sp.add_argument("--out", default=None, help=out_help)
+    sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
 def build_parser():
@@ -19,24 +30,139 @@ def build_parser():
     f.add_argument("--target-height-mm", type=float, default=30.0, help="crest height to match (Table 3)")
     f.add_argument("--width-weight", type=float, default=1.0, help="loss weight of the width error")
     f.add_argument("--height-weight", type=float, default=1.0, help="loss weight of the height error")
-    f.add_argument("--method", choices=("grid", "score"), default="grid",
-                   help="grid: gradient-free search on the exact CA; score: Adam on the score-function gradient")
+    f.add_argument("--method", choices=("relaxed", "score", "grid", "cma"), default="relaxed",
+                   help="relaxed: Adam with the relaxed model's Jacobian and the exact CA's residual; score: Adam on"
+                   " the score-function gradient; grid: gradient-free grid search on the exact CA; cma: CMA-ES on the"
+                   " exact CA (needs the 'cma' package)")
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
-    f.add_argument("--points", type=int, default=7, help="grid points per coefficient per round")
-    f.add_argument("--iters", type=int, default=None, help="refinement rounds (grid, default 3) or Adam steps"
-                   " (score, default 10)")
-    f.add_argument("--lr", type=float, default=0.1, help="score: Adam learning rate (in sigmoid-bounded units)")
-    f.add_argument("--tau-start", type=float, default=0.05, help="score: initial temperature, grain weights")
-    f.add_argument("--tau-end", type=float, default=0.01, help="score: final temperature (geometric annealing)")
-    f.add_argument("--steps", type=int, default=150, help="score: fixed horizon of every stochastic run")
-    f.add_argument("--resume", action="store_true", help="score: continue from --out DIR/checkpoint.npz")
-    f.add_argument("--seeds", type=int, default=32, help="ensemble size per evaluation during the search")
+    f.add_argument("--start-mu-grain", type=float, default=0.9, help="starting mu_grain (Table 4)")
+    f.add_argument("--start-mu-floor", type=float, default=0.43, help="starting mu_floor (Table 4)")
+    f.add_argument("--points", type=int, default=7, help="grid: points per coefficient per round")
+    f.add_argument("--popsize", type=int, default=8, help="cma: candidates per generation")
+    f.add_argument("--sigma", type=float, default=1.0, help="cma: initial step size in sigmoid-bounded units")
+    f.add_argument("--iters", type=int, default=None, help="Adam steps (relaxed, default 20; score, default 10),"
+                   " refinement rounds (grid, default 3) or generations (cma, default 8)")
+    f.add_argument("--lr", type=float, default=0.1, help="relaxed, score: Adam learning rate (sigmoid-bounded units)")
+    f.add_argument("--tau-start", type=float, default=None, help="relaxed, score: initial temperature in grain"
+                   " weights (default 0.5 relaxed, 0.05 score)")
+    f.add_argument("--tau-end", type=float, default=None, help="relaxed, score: final temperature, geometric"
+                   " annealing (default 0.5 relaxed, 0.01 score)")
+    f.add_argument("--residual", choices=("exact", "relaxed"), default="exact",
+                   help="relaxed: take the loss residual from the exact CA (default) or from the relaxed crest")
+    f.add_argument("--steps", type=int, default=150, help="relaxed, score: fixed horizon of every run")
+    f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
+    f.add_argument("--seeds", type=int, default=32, help="ensemble size per evaluation during the search (exact"
+                   " checks of relaxed, members of score, grid points, cma candidates)")
     f.add_argument("--validate-seeds", type=int, default=256, help="ensemble size of the final exact check")
-    f.add_argument("--seed", type=int, default=0, help="base seed")
-    f.add_argument("--json", action="store_true", help="print one JSON object")
-    f.add_argument("--out", default=None, help="folder for fit.json and fit.png")
-    f.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
+    gc = sub.add_parser("gradcheck", help="both gradient estimators against exact-CA finite differences",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    gc.add_argument("--seeds", type=int, default=1024, help="members of each exact ensemble and of the score"
+                    " estimator (split into --batches)")
+    gc.add_argument("--batches", type=int, default=8, help="score: batches for its standard error")
+    gc.add_argument("--h", type=float, default=0.05, help="finite-difference half step in mu")
+    _common_flags(gc, "folder for gradcheck.json and gradcheck.md")
+    ls = sub.add_parser("landscape", help="exact-CA loss over a grid of (mu_grain, mu_floor)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ls.add_argument("--points", type=int, default=11, help="grid points per coefficient")
+    ls.add_argument("--seeds", type=int, default=32, help="ensemble size per grid point")
+    ls.add_argument("--truth", default="0.7,0.35", help="mu_grain,mu_floor of a synthetic target made by the exact"
+                    " CA (256 seeds); '' for none")
+    ls.add_argument("--target-width-mm", type=float, default=155.0, help="measured crest width (Table 3)")
+    ls.add_argument("--target-height-mm", type=float, default=30.0, help="measured crest height (Table 3)")
+    _common_flags(ls, "folder for landscape.json and landscape.png")
+    rp = sub.add_parser("report", help="error against run time for every method, and the stability suite",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    rp.add_argument("--out", default="docs/report", help="folder for error_vs_runtime.png, report.json, report.md")
+    rp.add_argument("--quick", action="store_true", help="small scene and tiny sizes (under 2 minutes)")
+    rp.add_argument("--fits", default=None, help="read the calibration fits from DIR/real_<method>/fit.json"
+                    " (docs/calibration/run.py writes them) instead of running them")
+    rp.add_argument("--json", action="store_true", help="print one JSON object")
+    rp.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
+
+
+def run_report(args) -> dict:
+    from calibrate.report import build_report
+
+    if args.fits and not os.path.isdir(args.fits):
+        raise ValueError(f"--fits {args.fits}: no such folder")
+    return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits)
+
+
+def _report_text(args, out) -> str:
+    from calibrate.report import summary_md
+
+    return summary_md(out) + f"\nwritten to {args.out}/"
+
+
+def run_landscape(args) -> dict:
+    from calibrate import landscape
+    from calibrate.exact import crest_at
+
+    if args.points < 2 or args.seeds < 1:
+        raise ValueError(f"need --points >= 2 and --seeds >= 1, got {args.points}, {args.seeds}")
+    targets = [("experiment", Target(args.target_width_mm, args.target_height_mm), None)]
+    if args.truth:
+        try:
+            mg, mf = (float(v) for v in args.truth.split(","))
+        except ValueError as e:
+            raise ValueError(f"--truth must be 'mu_grain,mu_floor', got {args.truth!r}") from e
+        truth = {"mu_grain": mg, "mu_floor": mf}
+        ev = crest_at([truth], seeds=256, seed=args.seed + 11)
+        targets.append((f"synthetic, exact CA at mu* = ({mg}, {mf})",
+                        Target(float(ev["width_mm"][0]), float(ev["height_mm"][0])), truth))
+    grid = landscape.crest_grid(args.points, args.seeds, args.seed, progress=not args.quiet)
+    out = {"grid": grid, "targets": []}
+    for name, t, truth in targets:
+        g = landscape.with_loss(grid, t)
+        i = int(np.argmin(g["loss"]))
+        best = {"mu_grain": grid["axes"][0][i // args.points], "mu_floor": grid["axes"][1][i % args.points]}
+        out["targets"].append({"name": name, "width_mm": t.width_mm, "height_mm": t.height_mm, "truth": truth,
+                               "loss": g["loss"], "best_grid_mu": best, "best_grid_loss": float(np.min(g["loss"])),
+                               "plateau_fraction": landscape.plateau_fraction(g)})
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "landscape.json"), "w") as fh:
+            json.dump(out, fh, indent=2)
+        grids = [landscape.with_loss(grid, Target(t["width_mm"], t["height_mm"])) for t in out["targets"]]
+        titles = [f"{t['name']}: {t['width_mm']:.1f} x {t['height_mm']:.1f} mm" for t in out["targets"]]
+        landscape.plot(grids, titles, os.path.join(args.out, "landscape.png"),
+                       [{"truth": t["truth"], "fit": t["best_grid_mu"]} for t in out["targets"]])
+    return out
+
+
+def _landscape_text(args, out) -> str:
+    lines = []
+    for t in out["targets"]:
+        b = t["best_grid_mu"]
+        lines.append(f"{t['name']} ({t['width_mm']:.1f} x {t['height_mm']:.1f} mm): best grid point mu_grain ="
+                     f" {b['mu_grain']:.3f}, mu_floor = {b['mu_floor']:.3f}, loss {t['best_grid_loss']:.5f};"
+                     f" {100 * t['plateau_fraction']:.0f}% of the grid shares the minimum")
+    return "\n".join(lines)
+
+
+def run_gradcheck(args) -> dict:
+    from calibrate.gradcheck import gradient_check, table
+
+    if not (np.isfinite(args.h) and 0 < args.h < 0.1):
+        raise ValueError(f"h must be in (0, 0.1), got {args.h}")
+    out = gradient_check(seeds=args.seeds, batches=args.batches, h=args.h, seed=args.seed, progress=not args.quiet)
+    out["table"] = table(out)
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "gradcheck.json"), "w") as fh:
+            json.dump(out, fh, indent=2)
+        with open(os.path.join(args.out, "gradcheck.md"), "w") as fh:
+            fh.write(out["table"] + "\n")
+    return out
+
+
+def _tau(args, start, end):
+    """(tau_start, tau_end) from the flags; ``end=None`` means "the same as the start"."""
+    t0 = start if args.tau_start is None else args.tau_start
+    t1 = (t0 if end is None else end) if args.tau_end is None else args.tau_end
+    return (t0, t1)
 
 
 def run_fit(args) -> dict:
@@ -46,19 +172,45 @@ def run_fit(args) -> dict:
         raise ValueError(f"seed must be in [0, 2**32), got {args.seed}")
     if args.resume and not args.out:
         raise ValueError("--resume needs --out DIR (the checkpoint lives there)")
+    # Every flag is checked up front, whichever method it belongs to.
+    for name, lo in (("points", 2), ("popsize", 2), ("iters", 1), ("seeds", 1), ("validate_seeds", 1), ("steps", 1)):
+        v = getattr(args, name)
+        if v is not None and v < lo:
+            raise ValueError(f"{name.replace('_', '-')} must be >= {lo}, got {v}")
+    for name in ("lr", "tau_start", "tau_end", "sigma"):
+        v = getattr(args, name)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
+    start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
+    from calibrate.exact import default_scene
+    from calibrate.fit import reachability_warning
+
+    warning = reachability_warning(target, default_scene())
     if args.out:
         os.makedirs(args.out, exist_ok=True)
+    if warning and not args.quiet:
+        print(f"warning: {warning}", file=sys.stderr)
+    ck = os.path.join(args.out, "checkpoint.npz") if args.out else None
+    common = dict(start=start, validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet)
+    if args.resume and args.method not in ("relaxed", "score"):
+        raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
     if args.method == "grid":
-        res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds,
-                       validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet)
-    else:
-        ck = os.path.join(args.out, "checkpoint.npz") if args.out else None
+        res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds, **common)
+    elif args.method == "cma":
+        res = cma_fit(target, names, iters=args.iters or 8, popsize=args.popsize, sigma=args.sigma, seeds=args.seeds,
+                      **common)
+    elif args.method == "score":
         res = score_fit(target, names, iters=args.iters or 10, seeds=args.seeds, lr=args.lr,
-                        tau=(args.tau_start, args.tau_end), steps=args.steps,
-                        validate_seeds=args.validate_seeds, seed=args.seed, checkpoint=ck,
-                        resume=args.resume, progress=not args.quiet)
+                        tau=_tau(args, 0.05, 0.01), steps=args.steps, checkpoint=ck,
+                        resume=args.resume, **common)
+    else:
+        res = relaxed_fit(target, names, iters=args.iters or 20, lr=args.lr,
+                          tau=_tau(args, 0.5, None), steps=args.steps,
+                          residual=args.residual, check_seeds=args.seeds, checkpoint=ck, resume=args.resume,
+                          **common)
     out = res.to_json()
     out["target"] = {"width_mm": target.width_mm, "height_mm": target.height_mm}
+    out["warning"] = warning
     if args.out:
         with open(os.path.join(args.out, "fit.json"), "w") as fh:
             json.dump(out, fh, indent=2)
@@ -79,10 +231,20 @@ def _text(args, out) -> str:
         f"  {out['simulator_calls']} compiled ensemble runs, {out['ensemble_members']} members,"
         f" {out['wall_s']:.1f} s",
     ]
+    if out.get("warning"):
+        lines.append(f"  WARNING: {out['warning']}")
     if out["exact"]["edge_hit_fraction"] > 0:
         lines.append("  WARNING: grains reached the domain edge at the fit")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-    return run_main(build_parser(), argv, run_fit, _text)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "gradcheck":
+        return run_main(parser, argv, run_gradcheck, lambda a, out: out["table"])
+    if args.command == "report":
+        return run_main(parser, argv, run_report, _report_text)
+    if args.command == "landscape":
+        return run_main(parser, argv, run_landscape, _landscape_text)
+    return run_main(parser, argv, run_fit, _text)

@@ -19,7 +19,7 @@ def default_scene():
     return scenes.cylinder(21, 14, margin=42)
 
 
-def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000):
+def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False):
     """Exact crest for each of ``k`` parameter sets.
 
     Args:
@@ -30,8 +30,10 @@ def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000):
     Returns:
       dict of arrays over the k sets: ``width_mm``, ``height_mm`` (means),
       ``width_sem``, ``height_sem``, ``edge_hit`` (fraction), ``settled``
-      (fraction), and ``steps``, ``wall_s``, ``members``.
+      (fraction), ``width_all``, ``height_all`` (``(k, seeds)`` per
+      member), and ``steps``, ``wall_s``, ``members``.
     """
     scene = scene or default_scene()
     params = {name: [float(m.get(name, MEASURED_MU[name])) for m in mus] for name in FRICTION.param_names}
-    return ensemble_crests(scene, FRICTION, params, len(mus), seeds=seeds, seed=seed, max_steps=max_steps)
+    return ensemble_crests(scene, FRICTION, params, len(mus), seeds=seeds, seed=seed, max_steps=max_steps,
+                           progress=progress)

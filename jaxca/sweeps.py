@@ -24,7 +24,8 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
     Returns:
       numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means),
       ``width_sem``, ``height_sem``, ``edge_hit`` and ``settled`` (fractions);
-      plus ``steps``, ``wall_s``, ``members``.
+      ``width_all``, ``height_all`` ``(k, seeds)`` per member; plus
+      ``steps``, ``wall_s``, ``members``.
     """
     if k < 1:
         raise ValueError("no parameter sets to evaluate")
@@ -40,6 +41,7 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
         "width_sem": sem(w), "height_sem": sem(h),
         "edge_hit": res.edge_hit.reshape(k, seeds).mean(axis=1),
         "settled": res.settled.reshape(k, seeds).mean(axis=1),
+        "width_all": w, "height_all": h,
         "steps": res.steps, "wall_s": res.wall_s, "members": k * seeds,
     }
 

@@ -45,7 +45,13 @@ def test_synthetic_recovery_within_one_cell():
     (["--method", "score", "--resume"], "--resume needs --out"),
     (["--method", "score", "--lr", "-1"], "lr"),
     (["--method", "score", "--tau-start", "0"], "tau"),
+    (["--tau-end", "nan"], "tau-end"),
     (["--method", "score", "--seeds", "1"], "seeds"),
+    (["--method", "grid", "--resume", "--out", "/tmp/x"], "--resume applies"),
+    (["--method", "relaxed", "--tau-start", "-1"], "tau"),
+    (["--popsize", "0"], "popsize"),
+    (["--steps", "0"], "steps"),
+    (["--start-mu-floor", "-0.1"], "mu_floor"),
 ])
 def test_cli_bad_input(argv, msg, capsys):
     assert main(["fit", "--quiet", *argv]) == 2
@@ -60,10 +66,64 @@ def test_score_fit_moves_towards_the_target_and_resumes(tmp_path):
     target = Target(150.0, 30.0, 1.0, 0.0)  # the small pile is far narrower: mu_floor must fall
     ck = tmp_path / "ck.npz"
     kw = dict(names=("mu_floor",), seeds=8, steps=60, validate_seeds=16, scene=SMALL, checkpoint=str(ck),
-              progress=False, lr=0.5)
+              progress=False, lr=0.5, tau=(0.05, 0.05))
+    with pytest.raises(ValueError, match="tau schedule"):
+        score_fit(target, iters=2, **dict(kw, tau=(0.05, 0.01)))
+        score_fit(target, iters=3, resume=True, **dict(kw, tau=(0.05, 0.01)))
     a = score_fit(target, iters=2, **kw)
     assert ck.exists() and len(a.loss_history) == 2
     assert a.mu["mu_floor"] < 0.43  # moved the right way from the measured value
     b = score_fit(target, iters=3, resume=True, **kw)
     assert len(b.loss_history) == 3 and b.loss_history[:2] == a.loss_history
     assert np.isfinite(b.exact["width_mm"]["mean"]) and b.exact["seeds"] == 16
+
+
+def test_relaxed_fit_improves_the_exact_loss_and_resume_equals_an_uninterrupted_run(tmp_path):
+    """Relaxed Jacobian, exact residual: the exact loss falls; 4 iterations + a resume to 5 = 5 in one go."""
+    from calibrate.fit import relaxed_fit, score_fit
+
+    target = Target(150.0, 30.0, 1.0, 0.0)
+    ck = tmp_path / "ck.npz"
+    kw = dict(names=("mu_floor",), check_seeds=8, steps=60, validate_seeds=16, scene=SMALL, progress=False, lr=0.3)
+    a = relaxed_fit(target, iters=4, checkpoint=str(ck), **kw)  # the exact crest is flat at first, then widens
+    assert ck.exists() and len(a.loss_history) == 4 and len(a.checks) == 4
+    assert a.mu["mu_floor"] < 0.43 and a.checks[-1]["loss"] < a.checks[0]["loss"]
+    b = relaxed_fit(target, iters=5, resume=True, checkpoint=str(ck), **kw)
+    c = relaxed_fit(target, iters=5, **kw)
+    assert b.loss_history == c.loss_history and b.trajectory == c.trajectory and b.mu == c.mu
+    assert len(b.checks) == 5 and b.exact == c.exact
+    with pytest.raises(ValueError, match="already has 5 iterations"):
+        relaxed_fit(target, iters=3, resume=True, checkpoint=str(ck), **kw)
+    with pytest.raises(ValueError, match="different fit"):
+        relaxed_fit(target, iters=6, resume=True, checkpoint=str(ck), **dict(kw, lr=0.1))
+    with pytest.raises(ValueError, match="different fit"):
+        score_fit(target, iters=6, resume=True, names=("mu_floor",), seeds=4, steps=60, validate_seeds=16,
+                  scene=SMALL, checkpoint=str(ck), progress=False)
+    ck.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="unreadable"):
+        relaxed_fit(target, iters=6, resume=True, checkpoint=str(ck), **kw)
+    with pytest.raises(ValueError, match="outside the fit's bounds"):
+        relaxed_fit(target, start={"mu_floor": 5.0}, iters=1, **kw)
+
+
+def test_cma_baseline_explores_and_beats_its_start():
+    from calibrate.fit import cma_fit, loss
+
+    target = Target(150.0, 30.0, 1.0, 0.0)  # far wider than the small pile at the measured mu
+    r = cma_fit(target, names=("mu_floor",), iters=3, popsize=4, seeds=8, validate_seeds=16, scene=SMALL,
+                progress=False)
+    start = crest_at([{}], seeds=8, scene=SMALL)
+    assert r.loss_history[-1] < loss(start["width_mm"][0], start["height_mm"][0], target)
+    assert r.mu["mu_floor"] < 0.43 and r.simulator_calls == 4 and r.exact["seeds"] == 16
+
+
+def test_fit_cli_writes_json_and_plot(tmp_path):
+    import json
+
+    out = tmp_path / "o"
+    assert main(["fit", "--quiet", "--method", "relaxed", "--iters", "1", "--seeds", "4", "--validate-seeds", "8",
+                 "--steps", "60", "--out", str(out), "--json"]) == 0
+    d = json.loads((out / "fit.json").read_text())
+    for key in ("mu", "exact", "loss_history", "iterations", "wall_s", "method"):
+        assert key in d
+    assert set(d["exact"]["width_mm"]) == {"mean", "sem"} and (out / "fit.png").stat().st_size > 10_000

@@ -1,0 +1,82 @@
+"""The relaxed-model gradient of the crest loss (the mean-field estimator).
+
+The state is an occupancy probability and every friction decision a
+sigmoid of temperature tau (:mod:`jaxca.relax_friction`).  After ``steps``
+relaxed steps the soft crest (:func:`jaxca.relax.soft_crest_mm`: the
+expected footprint count and a softmax column maximum) gives the loss of
+:func:`calibrate.fit.loss`, and ``jax.grad`` through the checkpointed
+``lax.scan`` gives its gradient.  One deterministic run per evaluation, no
+seeds.
+
+The default is the full pathwise gradient (``detach_forces=False``).  It is
+faithful to the relaxed model at tau >= 0.5 but explodes at tau <= 0.1
+(|dW/dmu| of 1e5 to 1e8 mm per unit mu at T = 150, against finite
+differences of the same relaxed crest of 1e2 to 1e3), because every step
+feeds the state back into sharp decisions.  ``detach_forces=True``
+differentiates the loads and forces through mu only: bounded at any tau,
+but biased (it underrates dW/dmu_grain 3 to 10 times).
+``docs/relaxation.md`` section 7 has the measurements.
+
+The relaxed crest itself is biased against the exact ensemble mean (the
+mean-field assumption); every fit is therefore judged on the exact CA.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from calibrate.targets import EXPERIMENT, Target
+from jaxca.engine import resolve_params
+from jaxca.relax import soft_crest_mm
+from jaxca.relax_friction import check_relaxable, relaxed_friction_run
+from jaxca.rules.friction import STOCHASTIC_FRICTION
+
+
+@functools.lru_cache(maxsize=16)
+def _estimator(scene, steps: int, detach_forces: bool):
+    def crest(theta):
+        p = relaxed_friction_run(scene, theta, steps, detach_forces=detach_forces)
+        w, h = soft_crest_mm(p)
+        return jnp.stack([w, h]), jnp.sum(p)
+
+    def fn(theta, tw, th, ww, wh, ext, use_ext):
+        (wh_rel, vjp, mass) = jax.vjp(crest, theta, has_aux=True)
+        # Loss residual: of the relaxed crest itself, or of an external (exact-CA) crest.
+        w, h = jnp.where(use_ext, ext, wh_rel)
+        ct = jnp.stack([2 * ww * (w - tw) / tw**2, 2 * wh * (h - th) / th**2])
+        loss = ww * ((w - tw) / tw) ** 2 + wh * ((h - th) / th) ** 2
+        return loss, wh_rel, mass, vjp(ct)[0]
+
+    return jax.jit(fn)
+
+
+def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=150, detach_forces=False,
+                     exact_crest=None):
+    """Loss and its gradient in ``params`` through the relaxed model.
+
+    Args:
+      scene: a static scene (no lift schedule), e.g. the cylinder.
+      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (scalars;
+        missing ones take the measured values and tau = 0.1).
+      steps: horizon (static; one compilation per horizon).
+      exact_crest: optional ``(width_mm, height_mm)`` measured on the exact
+        CA.  Given, the loss and its residual are those of this crest and
+        only the Jacobian d(crest)/d(mu) comes from the relaxed model
+        (``grad = J^T dL/dcrest``); otherwise both come from the relaxed
+        crest.
+
+    Returns:
+      ``{"grad": {name: value}, "loss", "width_mm", "height_mm" (the
+      relaxed crest), "mass"}``.
+    """
+    check_relaxable(scene)
+    p = resolve_params(scene, STOCHASTIC_FRICTION, params, 1)
+    theta = {k: v[0] for k, v in p.items()}
+    use_ext = exact_crest is not None
+    ext = jnp.asarray(exact_crest if use_ext else (0.0, 0.0), jnp.float32)
+    loss, crest, mass, g = _estimator(scene, int(steps), bool(detach_forces))(
+        theta, target.width_mm, target.height_mm, target.width_weight, target.height_weight, ext, use_ext)
+    return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": float(crest[0]),
+            "height_mm": float(crest[1]), "loss": float(loss), "mass": float(mass)}

@@ -1,0 +1,290 @@
+"""Error against run time, and the stability suite: ``python -m calibrate report [--out DIR] [--quick]``.
+
+Measured on this machine, after warm-up, with ``block_until_ready`` (the
+exact runs block on their result):
+
+1. **Exact ensemble**: standard error of crest width and height against the
+   number of seeds, and wall time.
+2. **Relaxed model**: bias of its crest against the exact-ensemble mean,
+   over tau and horizon, against wall time per evaluation and per gradient.
+3. **Score-function estimator**: error of d(loss)/d(mu_floor) against exact
+   central differences, over seeds, and wall time.
+4. **Calibration**: exact-CA crest error (mm, Euclidean over width and
+   height) against cumulative wall time, for every method.
+
+Then the stability suite (:mod:`calibrate.stability`).  Writes
+``error_vs_runtime.png``, ``report.json`` and ``report.md`` to ``DIR``.
+``--quick`` uses the small 11 x 8 cylinder and tiny sizes (under 2 minutes).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calibrate.exact import crest_at, default_scene
+from calibrate.relaxed import relaxed_gradient
+from calibrate.targets import EXPERIMENT, Target
+from jaxca import scenes
+from jaxca.relax import soft_crest_mm
+from jaxca.relax_friction import relaxed_friction_run
+from jaxca.rules.friction import MEASURED_MU
+
+SMALL = scenes.cylinder(11, 8, margin=24)
+
+FULL = dict(seeds=(16, 64, 256, 1024, 4096), taus=(1.0, 0.5, 0.3, 0.1, 0.03), horizons=(75, 150, 300),
+            score_seeds=(16, 64, 256), score_batches=4, fd_seeds=1024, fit_scale=1.0)
+QUICK = dict(seeds=(8, 32), taus=(1.0, 0.1), horizons=(60,), score_seeds=(4, 8), score_batches=2, fd_seeds=32,
+             fit_scale=0.0)
+
+
+def _timed(fn, *a, **k):
+    fn(*a, **k)  # warm-up (compilation)
+    t = time.perf_counter()
+    out = fn(*a, **k)
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - t
+
+
+def exact_sem(scene, mu, seeds_list, seed=0):
+    rows = []
+    for n in seeds_list:
+        crest_at([mu], seeds=n, seed=seed, scene=scene, max_steps=1)  # warm-up: compiles this ensemble size
+        t = time.perf_counter()
+        ev = crest_at([mu], seeds=n, seed=seed, scene=scene)  # returns numpy: blocked on the result
+        wall = time.perf_counter() - t
+        rows.append({"seeds": n, "width_mm": float(ev["width_mm"][0]), "width_sem": float(ev["width_sem"][0]),
+                     "height_mm": float(ev["height_mm"][0]), "height_sem": float(ev["height_sem"][0]),
+                     "wall_s": wall, "steps": int(ev["steps"])})
+    return rows
+
+
+def relaxed_bias(scene, mu, taus, horizons, exact_ref):
+    rows = []
+    for T in horizons:
+        fwd = jax.jit(lambda th, T=T: jnp.stack(soft_crest_mm(relaxed_friction_run(scene, th, T))))
+        for tau in taus:
+            th = {k: jnp.float32(v) for k, v in {**mu, "tau": tau}.items()}
+            c, t_eval = _timed(fwd, th)
+            # The gradient the fits use (shares its compilation with them).
+            _, t_grad = _timed(relaxed_gradient, scene, {**mu, "tau": tau}, steps=T)
+            w, h = (float(v) for v in c)
+            rows.append({"tau": tau, "steps": T, "width_mm": w, "height_mm": h,
+                         "bias_width_mm": w - exact_ref[0], "bias_height_mm": h - exact_ref[1],
+                         "bias_mm": float(np.hypot(w - exact_ref[0], h - exact_ref[1])),
+                         "eval_s": t_eval, "grad_s": t_grad})
+    return rows
+
+
+def score_error(scene, mu, seeds_list, batches, fd_seeds, target, tau=0.05, steps=150, h=0.05):
+    from calibrate.fit import loss
+    from calibrate.score import score_gradient
+
+    ev = crest_at([{**mu, "mu_floor": mu["mu_floor"] - h}, {**mu, "mu_floor": mu["mu_floor"] + h}],
+                  seeds=fd_seeds, scene=scene)
+    fd = float((loss(ev["width_mm"][1], ev["height_mm"][1], target)
+                - loss(ev["width_mm"][0], ev["height_mm"][0], target)) / (2 * h))
+    rows = []
+    for n in seeds_list:
+        p = {**mu, "tau": tau}
+        score_gradient(scene, p, target=target, seeds=n, steps=steps)  # warm-up
+        t = time.perf_counter()
+        g = [score_gradient(scene, p, target=target, seeds=n, seed=100 + b, steps=steps)["grad"]["mu_floor"]
+             for b in range(batches)]
+        wall = (time.perf_counter() - t) / batches
+        g = np.asarray(g)
+        rows.append({"seeds": n, "mean": float(g.mean()), "spread": float(g.std(ddof=1)),
+                     "rmse_vs_fd": float(np.sqrt(np.mean((g - fd) ** 2))), "wall_s": wall})
+    return {"fd": fd, "fd_seeds": fd_seeds, "tau": tau, "rows": rows}
+
+
+def _curve(name, d, target, scene, small):
+    """Exact crest error against cumulative wall time from a fit's JSON record."""
+    traj = np.asarray(d["trajectory"])
+    nn = len(d["grid"]["names"])
+    if name == "score":  # its trajectory holds the stochastic crest: measure the exact one at each iterate
+        mus = [dict(MEASURED_MU, **dict(zip(d["grid"]["names"], row[:nn]))) for row in traj]
+        ev = crest_at(mus, seeds=8 if small else 32, seed=2, scene=scene)
+        w, h = ev["width_mm"], ev["height_mm"]
+    else:
+        w, h = traj[:, -2], traj[:, -1]
+    err = np.hypot(np.asarray(w) - target.width_mm, np.asarray(h) - target.height_mm)
+    return {"wall_s": list(map(float, d["iteration_wall_s"])), "error_mm": err.tolist(),
+            "final_error_mm": float(np.hypot(*d["exact"]["error_mm"].values())), "total_wall_s": d["wall_s"],
+            "mu": d["mu"], "exact": d["exact"], "simulator_calls": d["simulator_calls"]}
+
+
+def calibration_curves(scene, target, scale, progress, fits_dir=None):
+    """Every method from the measured mu; exact crest error against cumulative wall time.
+
+    With ``fits_dir``, the fits are read from ``fits_dir/real_<method>/fit.json``
+    (as written by ``docs/calibration/run.py`` on this machine) instead of
+    being run again.
+    """
+    from calibrate import fit as F
+
+    if fits_dir is not None:
+        out = {}
+        for name in ("relaxed", "score", "grid", "cma"):
+            path = os.path.join(fits_dir, f"real_{name}", "fit.json")
+            if not os.path.exists(path):
+                out[name] = {"skipped": f"no {path}"}
+                continue
+            with open(path) as fh:
+                out[name] = dict(_curve(name, json.load(fh), target, scene, False), source=path)
+        return out
+
+    small = scale == 0.0
+    kw = dict(scene=scene, validate_seeds=16 if small else 256, progress=progress)
+    runs = {
+        "relaxed": lambda: F.relaxed_fit(target, iters=3 if small else 20, check_seeds=8 if small else 32,
+                                         steps=60 if small else 150, **kw),
+        "score": lambda: F.score_fit(target, iters=2 if small else 10, seeds=8 if small else 32,
+                                     steps=60 if small else 150, **kw),
+        "grid": lambda: F.grid_fit(target, points=3 if small else 7, rounds=1 if small else 3,
+                                   seeds=8 if small else 32, **kw),
+        "cma": lambda: F.cma_fit(target, iters=2 if small else 8, popsize=4 if small else 8,
+                                 seeds=8 if small else 32, **kw),
+    }
+    out = {}
+    for name, run in runs.items():
+        try:
+            r = run()
+        except ValueError as e:  # e.g. the optional cma package missing
+            out[name] = {"skipped": str(e)}
+            continue
+        out[name] = _curve(name, r.to_json(), target, scene, small)
+    return out
+
+
+def plot(rep, path):
+    from jaxca.plotting import plt
+
+    fig, ax = plt.subplots(2, 2, figsize=(11, 8.5), constrained_layout=True)
+    a = ax[0, 0]
+    e = rep["exact"]
+    t = [r["wall_s"] for r in e]
+    a.loglog(t, [max(r["width_sem"], 1e-3) for r in e], "o-", label="width sem")
+    a.loglog(t, [max(r["height_sem"], 1e-3) for r in e], "s-", label="height sem")
+    for r in e:
+        a.annotate(str(r["seeds"]), (r["wall_s"], max(r["width_sem"], 1e-3)), fontsize=7)
+    a.set_xlabel("wall time per ensemble (s)")
+    a.set_ylabel("standard error (mm)")
+    a.set_title(f"exact CA: sem against seeds (mu = {rep['mu']['mu_grain']}, {rep['mu']['mu_floor']})", fontsize=9)
+    a.legend(fontsize=8)
+    a = ax[0, 1]
+    for T in sorted({r["steps"] for r in rep["relaxed"]}):
+        rows = [r for r in rep["relaxed"] if r["steps"] == T]
+        a.loglog([r["eval_s"] for r in rows], [r["bias_mm"] for r in rows], "o-", label=f"T = {T}, forward")
+        a.loglog([r["grad_s"] for r in rows], [r["bias_mm"] for r in rows], "x:", label=f"T = {T}, gradient")
+        for r in rows:
+            a.annotate(f"tau {r['tau']:g}", (r["eval_s"], r["bias_mm"]), fontsize=7)
+    a.set_xlabel("wall time per evaluation (s)")
+    a.set_ylabel("|relaxed crest - exact mean| (mm)")
+    a.set_title("relaxed model: bias against cost", fontsize=9)
+    a.legend(fontsize=7)
+    a = ax[1, 0]
+    s = rep["score"]
+    a.loglog([r["wall_s"] for r in s["rows"]], [r["rmse_vs_fd"] for r in s["rows"]], "o-", label="RMS error vs exact FD")
+    a.loglog([r["wall_s"] for r in s["rows"]], [r["spread"] for r in s["rows"]], "s:", label="spread (std)")
+    for r in s["rows"]:
+        a.annotate(str(r["seeds"]), (r["wall_s"], r["rmse_vs_fd"]), fontsize=7)
+    a.set_xlabel("wall time per gradient (s)")
+    a.set_ylabel("dL/dmu_floor error")
+    a.set_title(f"score estimator (tau {s['tau']}): exact FD = {s['fd']:+.3f}", fontsize=9)
+    a.legend(fontsize=8)
+    a = ax[1, 1]
+    for name, c in rep["calibration"].items():
+        if "skipped" in c:
+            continue
+        a.loglog(np.maximum(c["wall_s"], 1e-3), np.maximum(c["error_mm"], 1e-2), "o-", ms=3, label=name)
+    a.axhline(3.5, color="k", lw=0.8, ls="--", label="one cell (3.5 mm)")
+    a.set_xlabel("cumulative wall time (s)")
+    a.set_ylabel("exact-CA crest error (mm)")
+    a.set_title(f"calibration to {rep['target'][0]:g} x {rep['target'][1]:g} mm", fontsize=9)
+    a.legend(fontsize=8)
+    for a in ax.ravel():
+        a.grid(alpha=0.3, which="both")
+    fig.suptitle(f"error against run time ({rep['machine']['summary']})", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def machine() -> dict:
+    return {"platform": platform.platform(), "python": platform.python_version(), "jax": jax.__version__,
+            "devices": [str(d) for d in jax.devices()], "cpus": os.cpu_count(),
+            "summary": f"{os.cpu_count()} CPU cores, JAX {jax.__version__}, {jax.devices()[0].platform}"}
+
+
+def summary_md(rep) -> str:
+    m = rep["machine"]
+    lines = [f"# Error against run time{' (quick)' if rep['quick'] else ''}", "",
+             f"Machine: {m['platform']}, {m['cpus']} cores, Python {m['python']}, JAX {m['jax']},"
+             f" devices {', '.join(m['devices'])}. Scene: {rep['scene']}. Total {rep['wall_s']:.0f} s.", "",
+             "## Exact ensemble", "", "| seeds | width mm (sem) | height mm (sem) | wall s |", "|---|---|---|---|"]
+    for r in rep["exact"]:
+        lines.append(f"| {r['seeds']} | {r['width_mm']:.2f} ({r['width_sem']:.3f}) | {r['height_mm']:.2f}"
+                     f" ({r['height_sem']:.3f}) | {r['wall_s']:.2f} |")
+    lines += ["", "## Relaxed model (bias against the largest exact ensemble)", "",
+              "| tau | steps | crest mm | bias mm | forward s | gradient s |", "|---|---|---|---|---|---|"]
+    for r in rep["relaxed"]:
+        lines.append(f"| {r['tau']:g} | {r['steps']} | {r['width_mm']:.1f} x {r['height_mm']:.1f} |"
+                     f" {r['bias_mm']:.1f} | {r['eval_s']:.3f} | {r['grad_s']:.3f} |")
+    s = rep["score"]
+    lines += ["", f"## Score estimator, dL/dmu_floor (exact FD {s['fd']:+.4f}, {s['fd_seeds']} seeds)", "",
+              "| seeds | mean | spread | RMS error | wall s |", "|---|---|---|---|---|"]
+    for r in s["rows"]:
+        lines.append(f"| {r['seeds']} | {r['mean']:+.4f} | {r['spread']:.4f} | {r['rmse_vs_fd']:.4f} |"
+                     f" {r['wall_s']:.2f} |")
+    lines += ["", "## Calibration", "", "| method | final exact error mm | wall s | simulator calls | mu |",
+              "|---|---|---|---|---|"]
+    for name, c in rep["calibration"].items():
+        if "skipped" in c:
+            lines.append(f"| {name} | skipped: {c['skipped']} | | | |")
+            continue
+        mu = ", ".join(f"{k} {v:.3f}" for k, v in c["mu"].items() if k != "mu_wall")
+        lines.append(f"| {name} | {c['final_error_mm']:.1f} | {c['total_wall_s']:.0f} | {c['simulator_calls']} | {mu} |")
+    lines += ["", "## Stability suite", "", "| case | result | detail |", "|---|---|---|"]
+    for r in rep["stability"]:
+        lines.append(f"| {r['case']} | {'pass' if r['ok'] else 'FAIL'} | {r['detail']} |")
+    return "\n".join(lines) + "\n"
+
+
+def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=True, fits_dir=None) -> dict:
+    from calibrate.stability import run_suite
+
+    cfg = QUICK if quick else FULL
+    scene = SMALL if quick else default_scene()
+    say = (lambda m: print(m, file=sys.stderr)) if progress else (lambda m: None)
+    t0 = time.perf_counter()
+    mu = dict(MEASURED_MU, mu_grain=0.9, mu_floor=0.25)  # on the steep flank: every estimator has work to do
+    rep = {"quick": quick, "scene": f"{scene.name} {scene.shape}", "mu": mu, "machine": machine(),
+           "target": [target.width_mm, target.height_mm]}
+    rep["exact"] = exact_sem(scene, mu, cfg["seeds"])
+    say(f"exact ensembles done, {time.perf_counter() - t0:.0f} s")
+    ref = rep["exact"][-1]
+    rep["relaxed"] = relaxed_bias(scene, mu, cfg["taus"], cfg["horizons"], (ref["width_mm"], ref["height_mm"]))
+    say(f"relaxed model done, {time.perf_counter() - t0:.0f} s")
+    rep["score"] = score_error(scene, mu, cfg["score_seeds"], cfg["score_batches"], cfg["fd_seeds"], target,
+                               steps=60 if quick else 150)
+    say(f"score estimator done, {time.perf_counter() - t0:.0f} s")
+    rep["calibration"] = calibration_curves(scene, target, cfg["fit_scale"], progress=False, fits_dir=fits_dir)
+    rep["calibration_source"] = fits_dir or "run here"
+    say(f"calibration done, {time.perf_counter() - t0:.0f} s")
+    rep["stability"] = run_suite(quick=quick)
+    say(f"stability suite done, {time.perf_counter() - t0:.0f} s")
+    rep["wall_s"] = time.perf_counter() - t0
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "report.json"), "w") as fh:
+        json.dump(rep, fh, indent=2)
+    with open(os.path.join(out_dir, "report.md"), "w") as fh:
+        fh.write(summary_md(rep))
+    plot(rep, os.path.join(out_dir, "error_vs_runtime.png"))
+    return rep

@@ -1,0 +1,27 @@
+"""The stability suite, one test per case (quick sizes), and the report's quick mode."""
+import json
+
+import pytest
+
+from calibrate import stability
+
+
+@pytest.mark.parametrize("name", list(stability.CASES))
+def test_stability_case(name):
+    ok, detail = stability.CASES[name](True)
+    assert ok, detail
+
+
+def test_report_quick_runs_and_writes_everything(tmp_path):
+    from calibrate.cli import main
+
+    assert main(["report", "--quick", "--quiet", "--out", str(tmp_path), "--json"]) == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert {"exact", "relaxed", "score", "calibration", "stability", "machine"} <= set(rep)
+    assert all(r["ok"] for r in rep["stability"]), rep["stability"]
+    sems = [r["width_sem"] for r in rep["exact"]]
+    assert sems[-1] <= sems[0] + 1e-9  # more seeds, no larger error
+    for c in rep["calibration"].values():
+        assert "skipped" in c or len(c["error_mm"]) == len(c["wall_s"]) > 0
+    assert (tmp_path / "error_vs_runtime.png").stat().st_size > 20_000
+    assert "Stability suite" in (tmp_path / "report.md").read_text()
