@@ -19,6 +19,11 @@ def default_scene():
     return scenes.cylinder(21, 14, margin=42)
 
 
+def small_scene():
+    """An 11 x 8 cylinder with 24 free cells each side: the quick and test scene (compiles and runs fast)."""
+    return scenes.cylinder(11, 8, margin=24)
+
+
 def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False):
     """Exact crest for each of ``k`` parameter sets.
 

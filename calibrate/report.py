@@ -28,15 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calibrate.exact import crest_at, default_scene
+from calibrate.exact import crest_at, default_scene, small_scene
 from calibrate.relaxed import relaxed_gradient
 from calibrate.targets import EXPERIMENT, Target
-from jaxca import scenes
 from jaxca.relax import soft_crest_mm
 from jaxca.relax_friction import relaxed_friction_run
 from jaxca.rules.friction import MEASURED_MU
 
-SMALL = scenes.cylinder(11, 8, margin=24)
+SMALL = small_scene()
 
 FULL = dict(seeds=(16, 64, 256, 1024, 4096), taus=(1.0, 0.5, 0.3, 0.1, 0.03), horizons=(75, 150, 300),
             score_seeds=(16, 64, 256), score_batches=4, fd_seeds=1024, fit_scale=1.0)

@@ -9,16 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-SMALL = None
-
-
-def _small():
-    global SMALL
-    if SMALL is None:
-        from jaxca import scenes
-
-        SMALL = scenes.cylinder(11, 8, margin=24)
-    return SMALL
+from calibrate.exact import small_scene as _small  # scenes hash by value: every call shares the compilations
 
 
 def _relaxed_case(tau, steps):

@@ -54,8 +54,6 @@ relaxed: the lift schedule, glued cells and the tilt test (a clear error).
 """
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,10 +94,6 @@ def _lindley(a, m):
         return c, c
 
     return _scan_x(f, jnp.zeros_like(a[..., 0]), (a, m))
-
-
-def _sig(z):
-    return jax.nn.sigmoid(z)
 
 
 # ---------------------------------------------------------------- forces
@@ -187,11 +181,11 @@ def _bodies(excess, pushed, rest_p, load, tau):
     pi = jnp.where(pushed, rest_p, 0.0)
     lind = _lindley(a, pi)
     tol = CARRY_TOL * (1.0 + load)
-    fire = _sig((lind - tol) / tau)
+    fire = jax.nn.sigmoid((lind - tol) / tau)
     # V(y) = a(y) + pi(y+1) V(y+1) - (1 - pi(y+1)) tol(y)
     pi_next = _shift_x(pi, 1, 0.0)
     v = _affine(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
-    beta = _sig((v + _shift_x(lind, -1, 0.0)) / tau)
+    beta = jax.nn.sigmoid((v + _shift_x(lind, -1, 0.0)) / tau)
     return pi, beta, fire
 
 
@@ -294,11 +288,6 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     return p - out + inflow
 
 
-@functools.lru_cache(maxsize=16)
-def _solid_of(scene):
-    return None if not np.any(scene.solid) else scene.solid
-
-
 def check_relaxable(scene):
     """Raise ``ValueError`` for a scene the relaxation does not cover."""
     if scene.pipe is not None:
@@ -310,7 +299,7 @@ def check_relaxable(scene):
 def relaxed_friction_run(scene, params, steps: int, *, checkpoint: bool = True, p0=None, detach_forces=False):
     """``steps`` relaxed friction steps from the scene's grains (``lax.scan``, checkpointed per step)."""
     check_relaxable(scene)
-    solid = _solid_of(scene)
+    solid = scene.solid  # an all-False mask compiles no wall term (see relaxed_friction_step)
     p = jnp.asarray(scene.init, jnp.result_type(params["mu_floor"], jnp.float32)) if p0 is None else p0
 
     def body(q, _):

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 
 from calibrate import landscape
+from calibrate.exact import small_scene
 from calibrate.gradcheck import gradient_check, table
 from calibrate.targets import Target
-from jaxca import scenes
 
-SMALL = scenes.cylinder(11, 8, margin=24)
+SMALL = small_scene()
 
 
 def test_gradient_check_rows_and_signs():

@@ -4,12 +4,11 @@ import numpy as np
 import pytest
 
 from calibrate.cli import main
-from calibrate.exact import crest_at
+from calibrate.exact import crest_at, small_scene
 from calibrate.fit import grid_fit, loss
 from calibrate.targets import Target
-from jaxca import scenes
 
-SMALL = scenes.cylinder(11, 8, margin=24)
+SMALL = small_scene()
 
 
 def test_loss_is_zero_at_target_and_weighted():
