@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -89,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
     s.add_argument("--tilt-layers", type=_pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
     s.add_argument("--max-steps", type=_nonneg_int, default=2000, help="step cap")
+    s.add_argument("--backend", choices=("dense", "packed"), default="dense",
+                   help="dense: any rule, one bool per cell; packed: neumann and moore only, 32 seeds per"
+                        " uint32 word (about 15x faster for large ensembles, its own random stream)")
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -108,7 +112,27 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of width and height against mu")
     w.add_argument("--json", action="store_true", help="print one JSON object")
     w.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+    b = sub.add_parser("bench", help="benchmark harness: jaxca against batched NumPy, measured in one run",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    b.add_argument("--quick", action="store_true", help="small ensembles and few steps, no main job (about 1 min)")
+    b.add_argument("--out", metavar="DIR", default=None, help="also write DIR/bench.json and DIR/bench.md")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
+
+
+def run_bench(args) -> dict:
+    from jaxca import bench
+
+    rep = bench.run_bench(quick=args.quick, progress=not args.quiet)
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "bench.json"), "w") as fh:
+            json.dump(rep, fh, indent=2)
+        with open(os.path.join(args.out, "bench.md"), "w") as fh:
+            fh.write(bench.markdown(rep))
+    return rep
 
 
 def _parse_range(text):
@@ -231,7 +255,7 @@ def run_simulate(args) -> dict:
     params = _mu(args) if rule.name == "friction" else None
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
-                   params=params, progress=not args.quiet)
+                   params=params, progress=not args.quiet, backend=args.backend)
     wall = time.perf_counter() - t0
     region = metrics.crop(res.occ, scene.region)
     out = {
@@ -288,9 +312,18 @@ def _text(out: dict) -> str:
     return "\n".join(lines)
 
 
+JOBS = {"simulate": lambda a: run_simulate(a), "sweep": lambda a: run_sweep(a), "bench": lambda a: run_bench(a)}
+
+
+def _render(args, out) -> str:
+    if args.command == "sweep":
+        return _sweep_text(out)
+    if args.command == "bench":
+        from jaxca import bench
+
+        return bench.markdown(out)
+    return _text(out)
+
+
 def main(argv=None) -> int:
-    return run_main(
-        build_parser(), argv,
-        lambda a: run_sweep(a) if a.command == "sweep" else run_simulate(a),
-        lambda a, out: _sweep_text(out) if a.command == "sweep" else _text(out),
-    )
+    return run_main(build_parser(), argv, lambda a: JOBS[a.command](a), _render)

@@ -334,6 +334,61 @@ def _as_int(name, value, minimum=0, maximum=None):
     return int(value)
 
 
+def member_sharding(n: int, devices=None):
+    """``NamedSharding`` of a leading member axis of size ``n`` over ``devices``.
+
+    A one-axis :class:`jax.sharding.Mesh` named ``"members"`` over the given
+    devices (default: all of ``jax.devices()``).  Returns ``None`` when
+    there is one device (nothing to shard) or ``n`` is not a multiple of the
+    device count (callers pad first, see :func:`simulate`).
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    if len(devices) < 2 or n % len(devices):
+        return None
+    mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("members"))
+
+
+def _pad_members(a, n_to):
+    """Pad a leading member axis to ``n_to`` with copies of the first entries (dropped afterwards)."""
+    n = a.shape[0]
+    if n_to == n:
+        return a
+    reps = -(-n_to // n)
+    return jnp.concatenate([a] * reps)[:n_to] if isinstance(a, jax.Array) else np.concatenate([a] * reps)[:n_to]
+
+
+def _place(arrays, n, devices):
+    """Pad every array's member axis to a multiple of the device count and shard it."""
+    devs = list(jax.devices() if devices is None else devices)
+    n_to = -(-n // len(devs)) * len(devs)
+    sharding = member_sharding(n_to, devs)
+    out = []
+    for a in arrays:
+        a = _pad_members(a, n_to)
+        out.append(jax.device_put(a, sharding) if sharding is not None else jax.device_put(a))
+    return out
+
+
+def _loop(run, carry, max_steps, chunk, progress, t_index=1, active_index=4):
+    """Call a chunk runner until it reports no activity or ``max_steps``."""
+    active = True
+    while active and int(carry[t_index]) < max_steps:
+        stop = min(int(carry[t_index]) + chunk, int(max_steps))
+        carry = run(*carry, jnp.int32(stop))
+        active = bool(carry[active_index])
+        carry = carry[:active_index]
+        if progress:
+            print(f"\r  step {int(carry[t_index])}/{max_steps}{'' if active else ' (settled)'}", end="",
+                  file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return carry
+
+
+BACKENDS = ("dense", "packed")
+
+
 def simulate(
     scene: Scene,
     rule: GravityRule,
@@ -346,6 +401,8 @@ def simulate(
     max_steps: int = 2000,
     chunk: int = 256,
     progress: bool = False,
+    backend: str = "dense",
+    devices=None,
 ) -> Result:
     """Run an ensemble until every member has settled, or ``max_steps``.
 
@@ -353,20 +410,39 @@ def simulate(
       scene, rule: static configuration.
       seeds: ensemble size B (ignored when ``keys`` is given).
       seed: base seed; member i uses ``fold_in(key(seed), i)``.
-      keys: optional ``(B,)`` array of PRNG keys instead of ``seed``/``seeds``.
+      keys: optional ``(B,)`` array of PRNG keys instead of ``seed``/``seeds``
+        (dense backend only).
       params: traced parameters, each a scalar or a ``(B,)`` array (a sweep).
       init: optional bool ``(B, *shape)`` or ``shape`` initial grains
         (default ``scene.init``).
       max_steps: step cap (>= 0).
       chunk: steps per compiled call; progress is printed between chunks.
       progress: print progress to stderr.
+      backend: ``"dense"`` (any rule; one bool per cell and member; the
+        random stream of :func:`step_bits`) or ``"packed"`` (gravity rules
+        only, 32 members per uint32 word, about 15x faster on large
+        ensembles; its own random stream, see :mod:`jaxca.packed`).
+      devices: devices to shard the ensemble over (default: all of
+        ``jax.devices()``); members (packed: groups of 32) are split over a
+        one-axis mesh with ``NamedSharding``.  Results do not depend on it.
     """
     _check_shape(scene, rule)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "packed":
+        from jaxca import packed
+
+        if not packed.supports(rule):
+            raise ValueError(f"rule {rule.name!r} cannot run on the packed backend (gravity rules only); "
+                             "use backend='dense'")
+        if keys is not None:
+            raise ValueError("the packed backend derives its keys from seed; pass seed and seeds, not keys")
     if keys is None:
         seeds = _as_int("seeds", seeds, 1)
         seed = _as_int("seed", seed, 0, 2**32)  # keys are 32-bit: larger seeds would alias
-        keys = ensemble_keys(seed, seeds)
-    n = keys.shape[0]
+        n = seeds
+    else:
+        n = keys.shape[0]
     max_steps = _as_int("max_steps", max_steps, 0, 2**31 - 1)
     chunk = _as_int("chunk", chunk, 1)
     occ0 = np.asarray(scene.init if init is None else init, dtype=bool)
@@ -377,26 +453,27 @@ def simulate(
     if np.any(occ0 & scene.solid) or (scene.pipe is not None and np.any(occ0 & scene.pipe)):
         raise ValueError("initial grains overlap solid cells")
     p = resolve_params(scene, rule, params, n)
-    run = _runner(scene, rule)
 
     t0 = time.perf_counter()
-    occ = jnp.asarray(occ0)
-    t = jnp.int32(0)
-    last_move = jnp.full((n,), -1, jnp.int32)
-    edge_hit = jnp.zeros((n,), bool)
-    active = True
-    while active and int(t) < max_steps:
-        stop = min(int(t) + chunk, int(max_steps))
-        occ, t, last_move, edge_hit, active = run(occ, keys, p, t, last_move, edge_hit, jnp.int32(stop))
-        active = bool(active)
-        if progress:
-            print(f"\r  step {int(t)}/{max_steps}{'' if active else ' (settled)'}", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
-    occ = np.asarray(jax.block_until_ready(occ))
+    if backend == "packed":
+        occ, steps, last_move, edge_hit = _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk,
+                                                           progress, devices)
+    else:
+        if keys is None:
+            keys = ensemble_keys(seed, n)
+        occ, keys_, *pp = _place([occ0, keys] + [p[k] for k in sorted(p)], n, devices)
+        p_ = dict(zip(sorted(p), pp))
+        m = occ.shape[0]
+        carry = (occ, jnp.int32(0), jnp.full((m,), -1, jnp.int32), jnp.zeros((m,), bool))
+        run = _runner(scene, rule)
+
+        def chunk_run(occ, t, last_move, edge_hit, stop):
+            return run(occ, keys_, p_, t, last_move, edge_hit, stop)
+
+        occ, t, last_move, edge_hit = _loop(chunk_run, carry, max_steps, chunk, progress, active_index=4)
+        occ = np.asarray(jax.block_until_ready(occ))[:n]
+        steps, last_move, edge_hit = int(t), np.asarray(last_move)[:n], np.asarray(edge_hit)[:n]
     wall = time.perf_counter() - t0
-    steps = int(t)
-    last_move = np.asarray(last_move)
     spatial = tuple(range(1, scene.ndim + 1))
     if scene.pipe is not None:
         done = np.asarray(p["lift_speed"]) * np.float32(max(steps - 1, 0)) >= scene.pipe_top
@@ -406,7 +483,35 @@ def simulate(
     return Result(
         scene=scene, rule=rule, occ=occ, steps=steps,
         settle_step=last_move + 1, settled=settled,
-        edge_hit=np.asarray(edge_hit), mass0=occ0.sum(axis=spatial),
+        edge_hit=edge_hit, mass0=occ0.sum(axis=spatial),
         mass=occ.sum(axis=spatial), params={k: np.asarray(v) for k, v in p.items()},
         wall_s=wall,
     )
+
+
+def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, devices):
+    """The packed backend of :func:`simulate`: returns ``(occ, steps, last_move, edge_hit)`` per member."""
+    from jaxca import packed
+
+    scalar = {}
+    for k, v in p.items():
+        v = np.asarray(v)
+        if not np.all(v == v[0]):
+            raise ValueError(f"the packed backend needs one value of {k!r} for the whole ensemble "
+                             "(its 32 members per word share the geometry); use backend='dense' for a sweep")
+        scalar[k] = jnp.float32(v[0])
+    g = packed.n_groups(n)
+    words, gkeys = _place([packed.pack(occ0), packed.group_keys(seed, g)], g, devices)
+    m = words.shape[0]
+    run = packed.packed_runner(scene, rule)
+    carry = (words, jnp.int32(0), jnp.full((m, packed.WORD), -1, jnp.int32), jnp.zeros((m,), jnp.uint32))
+
+    def chunk_run(words, t, last_move, edge_hit, stop):
+        return run(words, gkeys, scalar, t, last_move, edge_hit, stop)
+
+    words, t, last_move, edge_hit = _loop(chunk_run, carry, max_steps, chunk, progress)
+    words = np.asarray(jax.block_until_ready(words))[:g]
+    occ = packed.unpack(words, n)
+    last_move = np.asarray(last_move)[:g].reshape(-1)[:n]
+    edge_hit = packed.unpack(np.asarray(edge_hit)[:g], n)
+    return occ, int(t), last_move, edge_hit

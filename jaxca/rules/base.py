@@ -81,6 +81,16 @@ class GravityRule(abc.ABC):
         """
         return accepted
 
+    def move_masks(self, occ, blocked_at, heads):
+        """The rule as one mask per move, written with bitwise operators only.
+
+        Optional: gravity rules whose proposals depend on nothing but the
+        neighbourhood and one coin provide it, and then run on the
+        bit-sliced backend (:mod:`jaxca.packed`).  ``None`` means the rule
+        has no such form (the friction rule).
+        """
+        return None
+
     def runout_bound(self, height: int) -> Optional[int]:
         """Largest sideways travel (cells) of a grain starting ``height`` rows up."""
         return None

@@ -44,17 +44,19 @@ from jaxca.rules.base import GravityRule
 DOWN, DOWN_LEFT, DOWN_RIGHT = 1, 2, 3
 
 
-def moore_choice(occ, blocked_at, coin):
-    """Table 2 for every cell at once; see the module docstring for the rows.
+def moore_moves(occ, blocked_at, heads):
+    """Table 2 for every cell at once, as three masks ``(down, lower_left, lower_right)``.
 
-    Returns int8 ``(nz, nx)``: 0 stay, 1 down, 2 lower left, 3 lower right.
+    Only ``&``, ``|``, ``^`` and ``~`` are used, so the same code runs on
+    bool cells (``occ`` bool ``(nz, nx)``, ``heads`` the grain's coin) and
+    on bit-sliced words (uint32 ``(nz, nx)``, bit j = ensemble member j; see
+    :mod:`jaxca.packed`).  See the module docstring for the rows.
     """
     below = blocked_at((-1, 0))
     dl = blocked_at((-1, -1))
     dr = blocked_at((-1, 1))
     left = blocked_at((0, -1))
     right = blocked_at((0, 1))
-    heads = (coin & 1).astype(bool)
     down = occ & ~below
     side = occ & below
     # Rows 2-4 when both diagonals are vacant: move away from a pushing
@@ -62,6 +64,12 @@ def moore_choice(occ, blocked_at, coin):
     prefer_left = (right & ~left) | (~(left ^ right) & heads)
     go_left = side & ~dl & (dr | prefer_left)  # rows 4, 5, and row 2 heads
     go_right = side & ~dr & (dl | ~prefer_left)  # rows 3, 6, and row 2 tails
+    return down, go_left, go_right
+
+
+def moore_choice(occ, blocked_at, coin):
+    """Table 2 as proposals: int8 ``(nz, nx)``, 0 stay, 1 down, 2 lower left, 3 lower right."""
+    down, go_left, go_right = moore_moves(occ, blocked_at, (coin & 1).astype(bool))
     return jnp.where(
         down, DOWN, jnp.where(go_left, DOWN_LEFT, jnp.where(go_right, DOWN_RIGHT, 0))
     ).astype(jnp.int8)
@@ -73,6 +81,9 @@ class MooreRule(GravityRule):
 
     def propose(self, ctx):
         return moore_choice(ctx.occ, ctx.blocked_at, ctx.coin), None
+
+    def move_masks(self, occ, blocked_at, heads):
+        return moore_moves(occ, blocked_at, heads)
 
     def runout_bound(self, height):
         return max(height - 1, 0)

@@ -32,16 +32,22 @@ from jaxca.rules.base import GravityRule
 DOWN, LEFT, RIGHT = 1, 2, 3
 
 
-def neumann_choice(occ, blocked_at, coin):
-    """Table 1 for every cell at once.  Returns int8: 0 stay, 1 down, 2 left, 3 right."""
+def neumann_moves(occ, blocked_at, heads):
+    """Table 1 as three masks ``(down, left, right)``; bitwise only, so it
+    runs on bool cells and on bit-sliced words (see :func:`jaxca.rules.moore.moore_moves`)."""
     below = blocked_at((-1, 0))
     left = blocked_at((0, -1))
     right = blocked_at((0, 1))
-    heads = (coin & 1).astype(bool)
     down = occ & ~below
     side = occ & below
     go_left = side & ~left & (right | heads)  # rows 3 and 2 (heads)
     go_right = side & ~right & (left | ~heads)  # rows 4 and 2 (tails)
+    return down, go_left, go_right
+
+
+def neumann_choice(occ, blocked_at, coin):
+    """Table 1 for every cell at once.  Returns int8: 0 stay, 1 down, 2 left, 3 right."""
+    down, go_left, go_right = neumann_moves(occ, blocked_at, (coin & 1).astype(bool))
     return jnp.where(
         down, DOWN, jnp.where(go_left, LEFT, jnp.where(go_right, RIGHT, 0))
     ).astype(jnp.int8)
@@ -53,6 +59,9 @@ class NeumannRule(GravityRule):
 
     def propose(self, ctx):
         return neumann_choice(ctx.occ, ctx.blocked_at, ctx.coin), None
+
+    def move_masks(self, occ, blocked_at, heads):
+        return neumann_moves(occ, blocked_at, heads)
 
 
 NEUMANN = NeumannRule(name="neumann", moves=((-1, 0), (0, -1), (0, 1)), ranks=(0, 1, 1))

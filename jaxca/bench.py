@@ -1,0 +1,302 @@
+"""The benchmark harness: ``python -m jaxca bench [--json] [--quick] [--out DIR]``.
+
+Everything is measured in one run, on this machine, against baselines
+measured in the same run:
+
+* **Rules** (cell updates per second): the Moore rule (Table 2) on both
+  backends and the friction rule (Section 4), for ensembles of 1, 64, 1024
+  and 4096 seeds on the calibration's cylinder (14 x 105 cells), against the
+  batched NumPy implementations of :mod:`jaxca.baseline` on the same
+  ensemble, the same initial grains and the same number of steps.
+* **Relaxed model** (:mod:`jaxca.relax_friction`): forward and gradient
+  cost per step.
+* **Compute only what is needed**: the wall term's and the force pass's
+  cost, settling detection (steps run against steps needed) and the domain
+  sized from the rule's run-out bound instead of a fixed margin.
+* **The main job** (``python -m calibrate fit``, the README's default
+  calibration) end to end, in a fresh process, and where its time goes.
+
+Timing: every jaxca case is called once to compile (warm-up), then timed
+over ``repeat`` calls, each blocked with ``jax.block_until_ready``; the
+best call is reported (the least disturbed by the machine's other work).
+NumPy cases are timed the same way.  A case's ``ratio`` is
+``cells_per_s / baseline_cells_per_s``.  No figure here is asserted by a
+test: tests only run ``--quick`` so the harness cannot rot.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxca import baseline, engine, packed, scenes
+from jaxca.rules import FRICTION, MOORE
+from jaxca.rules.friction import MEASURED_MU
+
+FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=40, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
+            repeat=3, relaxed_steps=150, settle_seeds=1024, main_job=True)
+QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), repeat=1, relaxed_steps=20,
+             settle_seeds=64, main_job=False)
+
+
+def cylinder_scene():
+    """The calibration's scene: the 21 x 14 cylinder with 42 free columns each side (14 x 105)."""
+    return scenes.cylinder(21, 14, margin=42)
+
+
+def timed(fn, repeat=3, warmup=True):
+    """``(result, best seconds)`` of ``fn()`` after one warm-up call, each call blocked on its result.
+
+    NumPy calls skip the warm-up (``warmup=False``): there is nothing to compile.
+    """
+    if warmup:
+        jax.block_until_ready(fn())
+    best, out = np.inf, None
+    for _ in range(max(repeat, 1)):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return out, best
+
+
+def _init(scene, n):
+    return np.broadcast_to(scene.init, (n, *scene.shape)).copy()
+
+
+def _steps_cells(scene, n, steps):
+    return float(n * int(np.prod(scene.shape)) * steps)
+
+
+def _case(name, rule, backend, n, steps, wall, base_wall, scene, **extra):
+    cells = _steps_cells(scene, n, steps)
+    rate = cells / wall
+    base_rate = cells / base_wall if base_wall else None
+    return {"name": name, "rule": rule, "backend": backend, "seeds": n, "steps": steps,
+            "cells": int(np.prod(scene.shape)), "wall_s": wall, "cells_per_s": rate,
+            "baseline": "numpy-batched", "baseline_wall_s": base_wall, "baseline_cells_per_s": base_rate,
+            "ratio": rate / base_rate if base_rate else None, **extra}
+
+
+def _dense_runner_call(scene, rule, n, steps, params=None, seed=0):
+    """A closure running ``steps`` steps of a dense ensemble (no early stop unless settled)."""
+    run = engine._runner(scene, rule)
+    keys = engine.ensemble_keys(seed, n)
+    p = engine.resolve_params(scene, rule, params, n)
+    occ = jnp.asarray(_init(scene, n))
+    args = (occ, keys, p, jnp.int32(0), jnp.full((n,), -1, jnp.int32), jnp.zeros((n,), bool), jnp.int32(steps))
+    return lambda: run(*args)
+
+
+def _packed_runner_call(scene, rule, n, steps, seed=0):
+    run = packed.packed_runner(scene, rule)
+    g = packed.n_groups(n)
+    words = jnp.asarray(packed.pack(_init(scene, n)))
+    gk = packed.group_keys(seed, g)
+    args = (words, gk, {}, jnp.int32(0), jnp.full((g, packed.WORD), -1, jnp.int32), jnp.zeros((g,), jnp.uint32),
+            jnp.int32(steps))
+    return lambda: run(*args)
+
+
+def rule_cases(cfg, say=print):
+    """Moore (packed and dense) and friction against batched NumPy."""
+    scene = cylinder_scene()
+    rep = cfg["repeat"]
+    cases = []
+    for n in cfg["seeds"]:
+        steps = cfg["moore_steps"]
+        rng = np.random.default_rng(0)
+        init = _init(scene, n)
+        (_, ran), base = timed(lambda: baseline.moore_run(init, None, steps, rng), rep, warmup=False)
+        for backend, call in (("packed", _packed_runner_call(scene, MOORE, n, steps)),
+                              ("dense", _dense_runner_call(scene, MOORE, n, steps))):
+            out, wall = timed(call, rep)
+            assert int(out[1]) == ran == steps, "the timed run settled early; use fewer steps"
+            cases.append(_case(f"moore/{backend}/{n}", "moore", backend, n, steps, wall, base, scene))
+            say(_line(cases[-1]))
+    layout = engine.bit_layout(FRICTION.coin_bits, FRICTION.ranks)
+    for n in cfg["friction_seeds"]:
+        steps = cfg["friction_steps"]
+        rng = np.random.default_rng(0)
+        init = _init(scene, n)
+        mu = {k: np.full(n, v, np.float32) for k, v in MEASURED_MU.items()}
+        (_, ran), base = timed(lambda: baseline.friction_run(init, None, steps, rng, mu["mu_grain"],
+                                                             mu["mu_floor"], mu["mu_wall"], layout), 1,
+                              warmup=False)
+        out, wall = timed(_dense_runner_call(scene, FRICTION, n, steps), rep)
+        assert int(out[1]) == ran == steps
+        cases.append(_case(f"friction/dense/{n}", "friction", "dense", n, steps, wall, base, scene))
+        say(_line(cases[-1]))
+    return cases
+
+
+def _line(c):
+    ratio = f"{c['ratio']:.1f}x" if c["ratio"] else "-"
+    return (f"  {c['name']:<22} {c['cells_per_s']:.3g} cells/s   numpy {c['baseline_cells_per_s']:.3g}   "
+            f"ratio {ratio}")
+
+
+def relaxed_case(cfg, say=print):
+    """Relaxed friction model on the cylinder: forward and gradient cost per step."""
+    from jaxca.relax import soft_crest_mm
+    from jaxca.relax_friction import relaxed_friction_run
+
+    scene = cylinder_scene()
+    steps = cfg["relaxed_steps"]
+    theta = {"mu_grain": jnp.float32(0.9), "mu_floor": jnp.float32(0.43), "mu_wall": jnp.float32(0.43),
+             "tau": jnp.float32(0.5)}
+
+    def loss(th):
+        w, h = soft_crest_mm(relaxed_friction_run(scene, th, steps))
+        return ((w - 155.0) / 155.0) ** 2 + ((h - 30.0) / 30.0) ** 2
+
+    fwd = jax.jit(loss)
+    grad = jax.jit(jax.value_and_grad(loss))
+    _, t_fwd = timed(lambda: fwd(theta), cfg["repeat"])
+    _, t_grad = timed(lambda: grad(theta), cfg["repeat"])
+    out = {"name": "relaxed/cylinder", "steps": steps, "forward_s": t_fwd, "gradient_s": t_grad,
+           "forward_s_per_step": t_fwd / steps, "gradient_s_per_step": t_grad / steps,
+           "gradient_over_forward": t_grad / t_fwd}
+    say(f"  relaxed, T = {steps}: forward {t_fwd * 1e3:.1f} ms, value and gradient {t_grad * 1e3:.1f} ms "
+        f"({t_grad / t_fwd:.2f}x)")
+    return out
+
+
+def needs_cases(cfg, say=print):
+    """What leaving unused work out buys: wall terms, force pass, settling, domain size."""
+    scene = cylinder_scene()
+    rep = cfg["repeat"]
+    n = cfg["settle_seeds"]
+    out = {}
+    # Wall terms: the same cylinder with one solid cell in a far corner compiles the solid term.
+    solid = np.zeros(scene.shape, bool)
+    solid[-1, 0] = True
+    walled = scenes.Scene("cylinder+solid", scene.init, solid)
+    steps = cfg["moore_steps"]
+    _, t_open = timed(_dense_runner_call(scene, MOORE, n, steps), rep)
+    _, t_wall = timed(_dense_runner_call(walled, MOORE, n, steps), rep)
+    fsteps = cfg["friction_steps"]
+    _, t_fopen = timed(_dense_runner_call(scene, FRICTION, n, fsteps), rep)
+    _, t_fwall = timed(_dense_runner_call(walled, FRICTION, n, fsteps), rep)
+    out["wall_terms"] = {"seeds": n, "moore_open_s_per_step": t_open / steps, "moore_walled_s_per_step": t_wall / steps,
+                         "friction_open_s_per_step": t_fopen / fsteps,
+                         "friction_walled_s_per_step": t_fwall / fsteps}
+    say(f"  wall terms: Moore {t_wall / t_open:.2f}x, friction {t_fwall / t_fopen:.2f}x the cost without them")
+    out["force_pass"] = {"friction_over_moore_dense": (t_fopen / fsteps) / (t_open / steps)}
+    say(f"  force pass and slides: friction step {out['force_pass']['friction_over_moore_dense']:.1f}x a Moore step")
+    # Settling detection: steps run against the last member's last move.
+    cap = 2000
+    rows = []
+    for rule, backend, seeds in ((MOORE, "packed", n), (FRICTION, "dense", min(n, 64))):
+        res = engine.simulate(scene, rule, seeds=seeds, backend=backend, max_steps=cap, chunk=16)
+        rows.append({"rule": rule.name, "backend": backend, "seeds": seeds, "cap": cap, "steps_run": res.steps,
+                     "steps_needed": int(res.settle_step.max()), "settled": res.all_settled})
+        say(f"  settling, {rule.name}: ran {res.steps} steps for a last move at step {rows[-1]['steps_needed']} "
+            f"(cap {cap})")
+    out["settling"] = rows
+    # Domain from the run-out bound (Moore: a grain h rows up moves at most h - 1 columns).
+    margin = MOORE.runout_bound(14) + 1
+    sized = scenes.cylinder(21, 14, margin=margin)
+    walls = {}
+    for name, sc in (("fixed", scene), ("runout", sized)):
+        res, wall = timed(lambda sc=sc: engine.simulate(sc, MOORE, seeds=n, backend="packed", max_steps=cap), rep)
+        walls[name] = {"shape": list(sc.shape), "wall_s": wall, "edge_hit": bool(res.edge_hit.any()),
+                       "width_cells_max": int(res.occ[:, 0].any(axis=0).sum())}
+    out["domain"] = {"seeds": n, "fixed_margin": 42, "runout_margin": margin, **walls,
+                     "saving": walls["fixed"]["wall_s"] / walls["runout"]["wall_s"]}
+    say(f"  domain: margin {margin} from the run-out bound ({sized.shape[1]} columns, not 105): "
+        f"{out['domain']['saving']:.2f}x faster, edge hit: {walls['runout']['edge_hit']}")
+    return out
+
+
+def main_job_case(say=print):
+    """``python -m calibrate fit`` in a fresh process, and where its time goes."""
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "calibrate", "fit", "--out", d, "--quiet"],
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        if proc.returncode != 0:
+            raise RuntimeError(f"the main job failed: {proc.stderr.strip()[-500:]}")
+        with open(os.path.join(d, "fit.json")) as fh:
+            fit = json.load(fh)
+    its = fit.get("iteration_wall_s") or []
+    out = {"name": "main-job", "command": "python -m calibrate fit", "wall_s": wall, "fit_wall_s": fit["wall_s"],
+           "startup_and_import_s": wall - fit["wall_s"], "first_iteration_s": its[0] if its else None,
+           "iterations_s": its[-1] if its else None, "validation_s": fit["wall_s"] - its[-1] if its else None,
+           "iterations": fit.get("iterations")}
+    say(f"  main job: {wall:.1f} s end to end (fit {fit['wall_s']:.1f} s; first iteration, with compilation, "
+        f"{out['first_iteration_s']:.1f} s; validation {out['validation_s']:.1f} s)")
+    return out
+
+
+def machine():
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
+            "numpy": np.__version__, "devices": [str(d) for d in jax.devices()],
+            "device_kind": jax.devices()[0].device_kind}
+
+
+def run_bench(quick=False, progress=True):
+    """Run every case; returns the JSON-ready dict (``cases`` holds one object per rule case)."""
+    cfg = QUICK if quick else FULL
+    say = (lambda s: print(s, file=sys.stderr, flush=True)) if progress else (lambda s: None)
+    t0 = time.perf_counter()
+    say("rules against batched NumPy (cylinder 14 x 105):")
+    rep = {"machine": machine(), "quick": quick, "config": dict(cfg), "cases": rule_cases(cfg, say)}
+    say("relaxed model:")
+    rep["relaxed"] = relaxed_case(cfg, say)
+    say("compute only what is needed:")
+    rep["needs"] = needs_cases(cfg, say)
+    if cfg["main_job"]:
+        say("main job:")
+        rep["main_job"] = main_job_case(say)
+    rep["wall_s"] = time.perf_counter() - t0
+    return rep
+
+
+def markdown(rep) -> str:
+    """The bench as Markdown: the machine, the rule table and the other measurements."""
+    m = rep["machine"]
+    lines = [f"Machine: {m['processor']}, {m['cpus']} CPUs, {m['platform']}; devices {', '.join(m['devices'])}; "
+             f"JAX {m['jax']}, NumPy {m['numpy']}, Python {m['python']}." + (" Quick run." if rep["quick"] else ""),
+             "", "| rule | backend | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
+             "|---|---|---|---|---|---|---|"]
+    for c in rep["cases"]:
+        lines.append(f"| {c['rule']} | {c['backend']} | {c['seeds']} | {c['steps']} | {c['cells_per_s']:.3g} | "
+                     f"{c['baseline_cells_per_s']:.3g} | {c['ratio']:.1f}x |")
+    r = rep["relaxed"]
+    lines += ["", f"Relaxed model, T = {r['steps']} steps: forward {r['forward_s'] * 1e3:.1f} ms "
+                  f"({r['forward_s_per_step'] * 1e3:.3f} ms per step), value and gradient {r['gradient_s'] * 1e3:.1f} ms "
+                  f"({r['gradient_over_forward']:.2f}x the forward pass)."]
+    nd = rep["needs"]
+    w = nd["wall_terms"]
+    lines += ["", "Compute only what is needed:",
+              f"- wall terms compiled into an open scene: Moore step "
+              f"{w['moore_walled_s_per_step'] / w['moore_open_s_per_step']:.2f}x, friction step "
+              f"{w['friction_walled_s_per_step'] / w['friction_open_s_per_step']:.2f}x the cost without them "
+              f"({w['seeds']} seeds, dense);",
+              f"- the force pass and slides: a friction step costs {nd['force_pass']['friction_over_moore_dense']:.1f}x "
+              "a Moore step (dense), which a gravity rule never pays;"]
+    for s in nd["settling"]:
+        lines.append(f"- settling detection, {s['rule']} ({s['backend']}, {s['seeds']} seeds): {s['steps_run']} steps "
+                     f"run, last move at step {s['steps_needed']}, cap {s['cap']};")
+    d = nd["domain"]
+    lines.append(f"- domain from the run-out bound: {d['runout']['shape'][1]} columns instead of "
+                 f"{d['fixed']['shape'][1]}, {d['saving']:.2f}x faster for a settled {d['seeds']}-seed Moore run "
+                 f"(packed), no edge hit: {not d['runout']['edge_hit']}.")
+    if rep.get("main_job"):
+        j = rep["main_job"]
+        lines += ["", f"Main job (`{j['command']}`): {j['wall_s']:.1f} s end to end: start-up and imports "
+                      f"{j['startup_and_import_s']:.1f} s, first iteration (compilation included) "
+                      f"{j['first_iteration_s']:.1f} s, all {j['iterations']} iterations {j['iterations_s']:.1f} s, "
+                      f"validation {j['validation_s']:.1f} s."]
+    lines.append(f"\nBench wall time {rep['wall_s']:.0f} s.")
+    return "\n".join(lines) + "\n"

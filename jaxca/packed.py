@@ -1,0 +1,171 @@
+"""Bit-sliced ensembles: 32 members of an ensemble in the bits of one word.
+
+The gravity rules (Tables 1 and 2) are boolean functions of a cell's
+neighbourhood and one coin.  Storing member ``j`` of a group of 32 in bit
+``j`` of every cell's uint32 word, one bitwise operation updates 32 members
+at once, and a neighbour read is a plain array shift (no bit shifts across
+words, no edge carries).  The rule's own code is shared with the dense
+backend: :meth:`jaxca.rules.GravityRule.move_masks` uses only ``& | ^ ~``,
+so it runs on bool cells and on words alike.
+
+**Layout.**  ``words``: uint32 ``(G, *shape)``, ``G = ceil(B / 32)``; member
+``i`` of the ensemble is bit ``i % 32`` of group ``i // 32``.  The last group
+is padded with copies of the scene's initial grains; they are dropped.
+
+**Randomness.**  At step ``t`` group ``g`` draws one uint32 per cell from
+``fold_in(group_key(seed, g), t)`` (threefry, as everywhere in jaxca;
+:func:`step_coins`): 32 fair coins per cell, one per member.  A cell's coin is used for
+exactly one purpose in a step: if the cell holds a grain, it is the grain's
+row-2 choice (Tables 1, 2); if the cell is vacant, it breaks the tie between
+its two rank-1 proposers (heads: the first of the pair, e.g. the lower-left
+mover of the Moore rule).  So every random choice is an independent fair
+bit: the tie-break is exactly fair, where the dense engine's 15-bit
+priorities favour the lower move index in 2**-15 of contested cells.
+
+This is the same automaton, with the same distribution of trajectories, but
+another random stream: member ``i`` of a packed run seeded ``s`` is a pure
+function of ``(s, i)`` whatever the ensemble size, and is not member ``i``
+of the dense run.  :func:`jaxca.baseline.moore_step` (NumPy, batched, bool)
+and :func:`jaxca.reference.reference_step` (cell by cell) reproduce a packed
+step bit for bit from the same coins; the tests check both.
+
+**Acceptance** (rules with ranks ``(0, 1, 1)``): a grain from straight above
+is always accepted; otherwise the one rank-1 proposer, or, if both propose,
+the one the target's coin picks.  Each grain moves at most once and each
+target takes at most one grain, so mass is exact in every bit.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxca.lattice import neighbour, side_edge_mask
+from jaxca.rules.base import GravityRule
+
+WORD = 32
+"""Members per word."""
+
+ONES = 0xFFFFFFFF
+_STREAM = 0x5EED0B17  # folded into the seed's key: packed groups never share a key with dense members
+
+
+def supports(rule: GravityRule) -> bool:
+    """Can ``rule`` run bit-sliced?  It needs :meth:`move_masks` and ranks (0, 1, 1)."""
+    return type(rule).move_masks is not GravityRule.move_masks and tuple(rule.ranks) == (0, 1, 1)
+
+
+def n_groups(members: int) -> int:
+    return -(-members // WORD)
+
+
+def group_keys(seed: int, groups: int):
+    """PRNG keys of groups ``0 .. groups-1`` of a packed ensemble seeded ``seed``."""
+    base = jax.random.fold_in(jax.random.key(seed), _STREAM)
+    return jax.vmap(lambda g: jax.random.fold_in(base, g))(jnp.arange(groups, dtype=jnp.uint32))
+
+
+def pack(occ: np.ndarray) -> np.ndarray:
+    """bool ``(B, *shape)`` -> uint32 ``(ceil(B/32), *shape)``; the padding bits are copies of member 0."""
+    occ = np.asarray(occ, bool)
+    b = occ.shape[0]
+    g = n_groups(b)
+    if g * WORD != b:
+        occ = np.concatenate([occ, np.broadcast_to(occ[:1], (g * WORD - b, *occ.shape[1:]))])
+    occ = occ.reshape(g, WORD, *occ.shape[1:]).astype(np.uint64)
+    weights = (np.uint64(1) << np.arange(WORD, dtype=np.uint64)).reshape((1, WORD) + (1,) * (occ.ndim - 2))
+    return (occ * weights).sum(axis=1).astype(np.uint32)
+
+
+def unpack(words, members: int) -> np.ndarray:
+    """uint32 ``(G, *shape)`` -> bool ``(members, *shape)``, member i = bit i % 32 of group i // 32."""
+    words = np.asarray(words, np.uint32)
+    shifts = np.arange(WORD, dtype=np.uint32).reshape((1, WORD) + (1,) * (words.ndim - 1))
+    bits = ((words[:, None] >> shifts) & np.uint32(1)).astype(bool)
+    return bits.reshape(-1, *words.shape[1:])[:members]
+
+
+def make_packed_step(rule: GravityRule):
+    """One step of one group: ``step(words, coin, solid) -> words``.
+
+    Args:
+      words: uint32 ``shape``, 32 members' grains.
+      coin: uint32 ``shape``, one fair bit per member and cell.
+      solid: bool ``shape`` solid cells shared by all members, or ``None``.
+    """
+    if not supports(rule):
+        raise ValueError(f"rule {rule.name!r} has no bit-sliced form (only gravity rules with ranks (0, 1, 1))")
+    d0, d1, d2 = rule.moves
+
+    def back(d):
+        return tuple(-o for o in d)
+
+    def step(words, coin, solid):
+        blocked = words if solid is None else words | jnp.where(solid, jnp.uint32(ONES), jnp.uint32(0))
+        m0, m1, m2 = rule.move_masks(words, lambda o: neighbour(blocked, o, ONES), coin)
+        # Proposals arriving at each target cell (rules only propose into vacant, non-solid cells).
+        in0, in1, in2 = neighbour(m0, back(d0), 0), neighbour(m1, back(d1), 0), neighbour(m2, back(d2), 0)
+        e1 = in1 & ~in0
+        e2 = in2 & ~in0
+        win1 = e1 & (~e2 | coin)  # the target's coin breaks the tie: heads for the first of the pair
+        win2 = e2 & (~e1 | ~coin)
+        leaving = m0 | neighbour(win1, d1, 0) | neighbour(win2, d2, 0)
+        return (words & ~leaving) | in0 | win1 | win2
+
+    return step
+
+
+def step_coins(gkeys, t, shape):
+    """uint32 ``(G, *shape)``: the coins of step ``t`` for every group.
+
+    Threefry in its non-partitionable form, which uses both 32-bit halves
+    of every threefry block (1.75x the words per second on this CPU); each
+    group's bits come from its own key, so sharding over groups is unaffected.
+    """
+    with jax.threefry_partitionable(False):
+        return jax.vmap(lambda k: jax.random.bits(jax.random.fold_in(k, t), shape, jnp.uint32))(gkeys)
+
+
+def _or_reduce(x, axes):
+    return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_or, axes)
+
+
+@functools.lru_cache(maxsize=64)
+def packed_runner(scene, rule: GravityRule):
+    """Jitted chunk runner of a packed ensemble (the packed twin of ``engine._runner``).
+
+    ``run(words, gkeys, params, t, last_move, edge_hit, t_stop)`` with words
+    uint32 ``(G, *shape)``, ``last_move`` int32 ``(G, 32)``, ``edge_hit``
+    uint32 ``(G,)`` (bit per member) and scalar scene ``params``; runs until
+    ``t_stop`` or until no member moved in a step (and the pipe is gone).
+    """
+    from jaxca.engine import make_schedule_done, make_solid_fn
+
+    step = jax.vmap(make_packed_step(rule), in_axes=(0, 0, None))
+    solid_at = make_solid_fn(scene)
+    done_fn = make_schedule_done(scene)
+    edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
+    spatial = tuple(range(1, scene.ndim + 1))
+    shifts = jnp.arange(WORD, dtype=jnp.uint32)
+
+    def run(words, gkeys, params, t, last_move, edge_hit, t_stop):
+        def cond(c):
+            return (c[1] < t_stop) & c[4]
+
+        def body(c):
+            words, t, last_move, edge_hit, _ = c
+            coin = step_coins(gkeys, t, scene.shape)
+            new = step(words, coin, solid_at(t, params))
+            moved = _or_reduce(new ^ words, spatial)  # (G,) one bit per member
+            last_move = jnp.where(((moved[:, None] >> shifts) & 1) == 1, t, last_move)
+            edge_hit = edge_hit | _or_reduce(jnp.where(edge, new, jnp.uint32(0)), spatial)
+            active = jnp.any(moved != 0)
+            if done_fn is not None:
+                active = active | ~done_fn(t, params)
+            return new, t + 1, last_move, edge_hit, active
+
+        return jax.lax.while_loop(cond, body, (words, t, last_move, edge_hit, jnp.array(True)))
+
+    return jax.jit(run)

@@ -1,0 +1,37 @@
+"""The benchmark harness runs (``--quick``) and reports what it claims; no timing is asserted."""
+import json
+import math
+import os
+
+from jaxca.cli import main
+
+
+def test_bench_quick_json_and_files(tmp_path, capsys):
+    assert main(["bench", "--quick", "--json", "--quiet", "--out", str(tmp_path)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    names = {c["name"] for c in rep["cases"]}
+    assert {"moore/packed/1", "moore/packed/64", "moore/dense/64", "friction/dense/64"} <= names
+    for c in rep["cases"]:
+        for k in ("cells_per_s", "baseline_cells_per_s", "ratio"):
+            assert math.isfinite(c[k]) and c[k] > 0, (c["name"], k)
+        assert math.isclose(c["ratio"], c["cells_per_s"] / c["baseline_cells_per_s"])
+    r = rep["relaxed"]
+    assert r["forward_s"] > 0 and r["gradient_s"] > 0
+    for s in rep["needs"]["settling"]:
+        assert s["settled"] and s["steps_run"] - s["steps_needed"] <= 2  # stops right after the last move
+    d = rep["needs"]["domain"]
+    assert not d["runout"]["edge_hit"] and d["runout"]["width_cells_max"] == d["fixed"]["width_cells_max"]
+    assert rep["machine"]["jax"] and "main_job" not in rep
+    with open(os.path.join(tmp_path, "bench.json")) as fh:
+        assert json.load(fh)["cases"] == rep["cases"]
+    md = open(os.path.join(tmp_path, "bench.md")).read()
+    assert "| moore | packed | 64 |" in md and "NumPy batched" in md
+
+
+def test_bench_help_lists_flags(capsys):
+    try:
+        main(["bench", "--help"])
+    except SystemExit as e:
+        assert e.code == 0
+    out = capsys.readouterr().out
+    assert "--quick" in out and "--json" in out and "--out" in out
