@@ -185,21 +185,21 @@ def _bodies(excess, pushed, vacant_next, load):
     prev = np.concatenate([np.zeros_like(pushed[..., :1]), pushed[..., :-1]], axis=-1)
     start = pushed & ~prev
     a = np.where(pushed, excess, np.float32(0))
-    csum = np.cumsum(a, axis=-1, dtype=np.float32)
-    run_start = np.maximum.accumulate(np.where(start, idx, 0), axis=-1)
-    csum_before = np.concatenate([np.zeros_like(csum[..., :1]), csum[..., :-1]], axis=-1)
-    p = csum - np.take_along_axis(csum_before, run_start, axis=-1)
-    # The running minimum of P, restarted at each run's start (loop over x).
+    # P accumulated from each run's start, and its running minimum (restarted at starts), loop over x.
+    p = np.zeros_like(a)
     m = np.zeros_like(a)
+    acc = np.zeros(a.shape[:-1], a.dtype)
     low = np.zeros(a.shape[:-1], a.dtype)
     for x in range(nx):
-        low = np.where(start[..., x], p[..., x], np.minimum(low, p[..., x]))
-        m[..., x] = low
+        acc = np.where(start[..., x], a[..., x], acc + a[..., x])
+        low = np.where(start[..., x], acc, np.minimum(low, acc))
+        p[..., x], m[..., x] = acc, low
     m_before = np.concatenate([np.zeros_like(m[..., :1]), m[..., :-1]], axis=-1)
     q = np.where(start, np.float32(0), np.minimum(m_before, np.float32(0)))
     nxt = np.concatenate([pushed[..., 1:], np.zeros_like(pushed[..., :1])], axis=-1)
-    last = np.where(pushed & ~nxt, idx, nx - 1)
-    end = np.minimum.accumulate(np.where(pushed, last, nx - 1)[..., ::-1], axis=-1)[..., ::-1]
+    end = idx.copy()  # outside runs: the cell itself
+    for x in range(nx - 2, -1, -1):
+        end[..., x] = np.where(pushed[..., x] & nxt[..., x], end[..., x + 1], x)
     p_end = np.take_along_axis(p, end, axis=-1)
     head_ok = np.take_along_axis(pushed & vacant_next, end, axis=-1)
     tol = np.float32(CARRY_TOL) * (np.float32(1) + np.take_along_axis(load, end, axis=-1))

@@ -56,7 +56,7 @@ Eq. 1 test of sliding bodies, and it is not handed down
 
 Shapes: every per-cell output is ``(nz, nx)`` float; loads are in units of
 one grain's weight.  Computed as one ``lax.scan`` over rows from the top,
-with an associative (max-plus) scan along each row.
+with a sequential walk along each row for the carries.
 """
 from __future__ import annotations
 
@@ -65,11 +65,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxca.lattice import scan_x
+
 PUSH_K = 1.0
 """Geometry constant k = tan(alpha) of the half-grain contact: 45 degrees, the
 direction joining diagonal Moore neighbours."""
 
-_RESET = -1e30  # a carry can never survive a non-member cell
 
 
 class Forces(NamedTuple):
@@ -89,17 +90,13 @@ class Forces(NamedTuple):
 
 
 def _lindley(a, member):
-    """c(x) = max(0, c(x-1) + a(x)) along the last axis, reset where ~member."""
-    s = jnp.where(member, a, _RESET)
-    m = jnp.zeros_like(s)
+    """c(x) = max(0, c(x-1) + a(x)) along the last axis, reset to 0 where ~member (sequential walk)."""
 
-    def combine(left, right):
-        s1, m1 = left
-        s2, m2 = right
-        return s1 + s2, jnp.maximum(m2, m1 + s2)
+    def f(c, x):
+        c = jnp.where(x[1], jnp.maximum(c + x[0], 0.0), 0.0)
+        return c, c
 
-    s_acc, m_acc = jax.lax.associative_scan(combine, (s, m), axis=-1)
-    return jnp.where(member, jnp.maximum(m_acc, s_acc), 0.0)
+    return scan_x(f, jnp.zeros_like(a[..., 0]), (a, member))
 
 
 def _shift_x(a, d, fill):

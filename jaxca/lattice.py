@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -86,3 +87,16 @@ def row_index(shape: Sequence[int]) -> np.ndarray:
     return np.broadcast_to(
         np.arange(shape[0]).reshape((-1,) + (1,) * (len(shape) - 1)), shape
     )
+
+
+def scan_x(fn, init, xs, reverse=False):
+    """``lax.scan`` of ``fn`` along the last axis of every array in ``xs`` (a sequential walk over x).
+
+    ``fn(carry, x) -> (carry, y)`` sees one column (``(...,)`` slices) at a
+    time; the ``y`` are stacked back along the last axis.  On this CPU a
+    sequential walk over a 105-cell row is faster than an associative
+    (log-depth) scan, and it adds in the same order as a plain loop.
+    """
+    xs = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), xs)
+    _, ys = jax.lax.scan(fn, init, xs, reverse=reverse)
+    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), ys)

@@ -74,16 +74,17 @@ def pack(occ: np.ndarray) -> np.ndarray:
     g = n_groups(b)
     if g * WORD != b:
         occ = np.concatenate([occ, np.broadcast_to(occ[:1], (g * WORD - b, *occ.shape[1:]))])
-    occ = occ.reshape(g, WORD, *occ.shape[1:]).astype(np.uint64)
-    weights = (np.uint64(1) << np.arange(WORD, dtype=np.uint64)).reshape((1, WORD) + (1,) * (occ.ndim - 2))
-    return (occ * weights).sum(axis=1).astype(np.uint32)
+    # Members last, 8 per byte (bit j = member j), four bytes per little-endian uint32.
+    lanes = np.moveaxis(occ.reshape(g, WORD, *occ.shape[1:]), 1, -1)
+    byts = np.packbits(lanes, axis=-1, bitorder="little")  # (g, *shape, 4)
+    return np.ascontiguousarray(byts).view("<u4")[..., 0].astype(np.uint32)
 
 
 def unpack(words, members: int) -> np.ndarray:
     """uint32 ``(G, *shape)`` -> bool ``(members, *shape)``, member i = bit i % 32 of group i // 32."""
-    words = np.asarray(words, np.uint32)
-    shifts = np.arange(WORD, dtype=np.uint32).reshape((1, WORD) + (1,) * (words.ndim - 1))
-    bits = ((words[:, None] >> shifts) & np.uint32(1)).astype(bool)
+    words = np.ascontiguousarray(np.asarray(words, np.uint32).astype("<u4"))
+    bits = np.unpackbits(words[..., None].view(np.uint8), axis=-1, bitorder="little").astype(bool)  # (G, *shape, 32)
+    bits = np.moveaxis(bits, -1, 1)
     return bits.reshape(-1, *words.shape[1:])[:members]
 
 

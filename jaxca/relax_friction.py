@@ -59,17 +59,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.forces import PUSH_K, _shift_x, _step_slope
-from jaxca.lattice import neighbour
+from jaxca.lattice import neighbour, scan_x
 from jaxca.relax import moore_flux
 from jaxca.rules.friction import CARRY_TOL
 
 
 # ---------------------------------------------------------------- scans
-def _scan_x(fn, init, xs, reverse=False):
-    """``lax.scan`` along the last axis of every array in ``xs`` (a sequential walk over x)."""
-    xs = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), xs)
-    _, ys = jax.lax.scan(fn, init, xs, reverse=reverse)
-    return jnp.moveaxis(ys, 0, -1)
+_scan_x = scan_x
 
 
 def _affine(alpha, beta, reverse=False):

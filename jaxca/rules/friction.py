@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.forces import PUSH_K, force_pass
-from jaxca.lattice import neighbour
+from jaxca.lattice import neighbour, scan_x
 from jaxca.rules.base import GravityRule
 from jaxca.rules.moore import moore_choice
 
@@ -76,39 +76,40 @@ many grain weights (times 1 + the head's load): float32 rounding of a
 balanced chain never starts a slide."""
 
 
-def _segmented_cummin(values, start):
-    """Running minimum along the last axis, restarted where ``start`` is True."""
-
-    def combine(left, right):
-        f1, v1 = left
-        f2, v2 = right
-        return f1 | f2, jnp.where(f2, v2, jnp.minimum(v1, v2))
-
-    return jax.lax.associative_scan(combine, (start, values), axis=values.ndim - 1)[1]
-
-
 def _chains(excess, pushed, vacant_next):
     """Prefix sums of the pushed chains along the last axis (see :func:`_sliding_bodies`).
 
     Returns ``(end, q, p_end, head_ok)`` per cell: the index of the last cell
-    of its run; ``q = min(0, min_{s <= k < x} P(k))``; ``P`` at the run's
-    end; and whether the run ends next to a vacant cell.
+    of its run (the cell itself outside runs); ``q = min(0, min_{s <= k < x}
+    P(k))``; ``P`` at the run's end; and whether the run ends next to a
+    vacant cell.  Two sequential walks along the row: forwards for ``P``
+    (accumulated from each run's start) and its running minimum, backwards
+    for the run's end.
     """
     nx = excess.shape[-1]
-    idx = jnp.arange(nx)
-    prev = jnp.concatenate([jnp.zeros_like(pushed[..., :1]), pushed[..., :-1]], axis=-1)
-    start = pushed & ~prev
     a = jnp.where(pushed, excess, 0.0)
-    csum = jnp.cumsum(a, axis=-1)
-    run_start = jax.lax.cummax(jnp.where(start, idx, 0), axis=a.ndim - 1)
-    csum_before = jnp.concatenate([jnp.zeros_like(csum[..., :1]), csum[..., :-1]], axis=-1)
-    p = csum - jnp.take_along_axis(csum_before, run_start, axis=-1)
-    m = _segmented_cummin(p, start)  # min_{s <= k <= x} P(k)
-    m_before = jnp.concatenate([jnp.zeros_like(m[..., :1]), m[..., :-1]], axis=-1)
-    q = jnp.where(start, 0.0, jnp.minimum(m_before, 0.0))
-    nxt = jnp.concatenate([pushed[..., 1:], jnp.zeros_like(pushed[..., :1])], -1)
-    last = jnp.where(pushed & ~nxt, idx, nx - 1)
-    end = jax.lax.cummin(jnp.where(pushed, last, nx - 1), axis=a.ndim - 1, reverse=True)
+    zeros = jnp.zeros_like(a[..., 0])
+
+    def forward(c, x):
+        prev, acc, low = c
+        a_x, pu = x
+        start = pu & ~prev
+        q = jnp.where(start, 0.0, jnp.minimum(low, 0.0))
+        acc = jnp.where(start, a_x, acc + a_x)
+        low = jnp.where(start, acc, jnp.minimum(low, acc))
+        return (pu, acc, low), (acc, q)
+
+    p, q = scan_x(forward, (jnp.zeros_like(pushed[..., 0]), zeros, zeros), (a, pushed))
+    idx = jnp.broadcast_to(jnp.arange(nx, dtype=jnp.int32), pushed.shape)
+
+    def backward(c, x):
+        nxt, nxt_end = c
+        pu, i = x
+        e = jnp.where(pu & nxt, nxt_end, i)
+        return (pu, e), e
+
+    end = scan_x(backward, (jnp.zeros_like(pushed[..., 0]), jnp.zeros(pushed.shape[:-1], jnp.int32)),
+                 (pushed, idx), reverse=True)
     p_end = jnp.take_along_axis(p, end, axis=-1)
     head_ok = jnp.take_along_axis(pushed & vacant_next, end, axis=-1)
     return end, q, p_end, head_ok
