@@ -41,7 +41,7 @@ from jaxca import baseline, engine, packed, scenes
 from jaxca.rules import FRICTION, MOORE
 from jaxca.rules.friction import MEASURED_MU
 
-FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=40, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
+FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
             repeat=3, relaxed_steps=150, settle_seeds=1024, main_job=True)
 QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), repeat=1, relaxed_steps=20,
              settle_seeds=64, main_job=False)
@@ -118,7 +118,7 @@ def rule_cases(cfg, say=print):
         for backend, call in (("packed", _packed_runner_call(scene, MOORE, n, steps)),
                               ("dense", _dense_runner_call(scene, MOORE, n, steps))):
             out, wall = timed(call, rep)
-            assert int(out[1]) == ran == steps, "the timed run settled early; use fewer steps"
+            _check_ran(out, ran, steps)
             cases.append(_case(f"moore/{backend}/{n}", "moore", backend, n, steps, wall, base, scene))
             say(_line(cases[-1]))
     layout = engine.bit_layout(FRICTION.coin_bits, FRICTION.ranks)
@@ -131,10 +131,16 @@ def rule_cases(cfg, say=print):
                                                              mu["mu_floor"], mu["mu_wall"], layout), 1,
                               warmup=False)
         out, wall = timed(_dense_runner_call(scene, FRICTION, n, steps), rep)
-        assert int(out[1]) == ran == steps
+        _check_ran(out, ran, steps)
         cases.append(_case(f"friction/dense/{n}", "friction", "dense", n, steps, wall, base, scene))
         say(_line(cases[-1]))
     return cases
+
+
+def _check_ran(out, ran, steps):
+    if not int(out[1]) == ran == steps:
+        raise RuntimeError(f"a timed run settled before {steps} steps (jaxca {int(out[1])}, NumPy {ran}); "
+                           "time fewer steps so both sides do the same work")
 
 
 def _line(c):
@@ -189,6 +195,10 @@ def needs_cases(cfg, say=print):
                          "friction_open_s_per_step": t_fopen / fsteps,
                          "friction_walled_s_per_step": t_fwall / fsteps}
     say(f"  wall terms: Moore {t_wall / t_open:.2f}x, friction {t_fwall / t_fopen:.2f}x the cost without them")
+    lifted = scenes.cylinder(21, 14, margin=42, lift_speed=1.0)
+    _, t_lift = timed(_dense_runner_call(lifted, MOORE, n, steps), rep)
+    out["schedule"] = {"seeds": n, "moore_open_s_per_step": t_open / steps, "moore_lifted_s_per_step": t_lift / steps}
+    say(f"  lift schedule: Moore {t_lift / t_open:.2f}x the cost without it")
     out["force_pass"] = {"friction_over_moore_dense": (t_fopen / fsteps) / (t_open / steps)}
     say(f"  force pass and slides: friction step {out['force_pass']['friction_over_moore_dense']:.1f}x a Moore step")
     # Settling detection: steps run against the last member's last move.
@@ -274,17 +284,20 @@ def markdown(rep) -> str:
                      f"{c['baseline_cells_per_s']:.3g} | {c['ratio']:.1f}x |")
     r = rep["relaxed"]
     lines += ["", f"Relaxed model, T = {r['steps']} steps: forward {r['forward_s'] * 1e3:.1f} ms "
-                  f"({r['forward_s_per_step'] * 1e3:.3f} ms per step), value and gradient {r['gradient_s'] * 1e3:.1f} ms "
-                  f"({r['gradient_over_forward']:.2f}x the forward pass)."]
+                  f"({r['forward_s_per_step'] * 1e3:.3f} ms per step), value and gradient "
+                  f"{r['gradient_s'] * 1e3:.1f} ms ({r['gradient_over_forward']:.2f}x the forward pass)."]
     nd = rep["needs"]
-    w = nd["wall_terms"]
+    w, sch = nd["wall_terms"], nd["schedule"]
     lines += ["", "Compute only what is needed:",
               f"- wall terms compiled into an open scene: Moore step "
               f"{w['moore_walled_s_per_step'] / w['moore_open_s_per_step']:.2f}x, friction step "
               f"{w['friction_walled_s_per_step'] / w['friction_open_s_per_step']:.2f}x the cost without them "
               f"({w['seeds']} seeds, dense);",
-              f"- the force pass and slides: a friction step costs {nd['force_pass']['friction_over_moore_dense']:.1f}x "
-              "a Moore step (dense), which a gravity rule never pays;"]
+              f"- the pipe's lift schedule: Moore step "
+              f"{sch['moore_lifted_s_per_step'] / sch['moore_open_s_per_step']:.2f}x the cost of the open cylinder;",
+              f"- the force pass and slides: a friction step costs "
+              f"{nd['force_pass']['friction_over_moore_dense']:.1f}x a Moore step (dense), "
+              "which a gravity rule never pays;"]
     for s in nd["settling"]:
         lines.append(f"- settling detection, {s['rule']} ({s['backend']}, {s['seeds']} seeds): {s['steps_run']} steps "
                      f"run, last move at step {s['steps_needed']}, cap {s['cap']};")

@@ -54,6 +54,8 @@ relaxed: the lift schedule, glued cells and the tilt test (a clear error).
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,31 +67,86 @@ from jaxca.rules.friction import CARRY_TOL
 
 
 # ---------------------------------------------------------------- scans
-_scan_x = scan_x
+# The two row recursions carry hand-written reverse-mode rules: each adjoint
+# is one more sequential walk (the recursion transposed), where autodiff of
+# the scan would store and replay every step's residuals.  Their gradients
+# equal autodiff's (tests/test_relax_friction.py), ties of the max included.
 
 
-def _affine(alpha, beta, reverse=False):
-    """y(x) = alpha(x) + beta(x) y(x -/+ 1) along the last axis, y = 0 beyond the ends."""
-
+def _affine_scan(alpha, beta, reverse):
     def f(y, ab):
         y = ab[0] + ab[1] * y
         return y, y
 
-    return _scan_x(f, jnp.zeros_like(alpha[..., 0]), (alpha, beta), reverse)
+    return scan_x(f, jnp.zeros_like(alpha[..., 0]), (alpha, beta), reverse)
 
 
+def _prev(y, reverse):
+    """y at the previous cell of the walk (x - 1, or x + 1 walking backwards), 0 before the first."""
+    return _shift_x(y, 1 if reverse else -1, 0.0)
+
+
+def _next(y, reverse):
+    return _shift_x(y, -1 if reverse else 1, 0.0)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _affine(alpha, beta, reverse=False):
+    """y(x) = alpha(x) + beta(x) y(x -/+ 1) along the last axis, y = 0 beyond the ends."""
+    return _affine_scan(alpha, beta, reverse)
+
+
+def _affine_fwd(alpha, beta, reverse):
+    y = _affine_scan(alpha, beta, reverse)
+    return y, (beta, y)
+
+
+def _affine_bwd(reverse, res, g):
+    beta, y = res
+    # lam(x) = g(x) + beta(next x) lam(next x): the same recursion, walked the other way.
+    lam = _affine_scan(g, _next(beta, reverse), not reverse)
+    return lam, lam * _prev(y, reverse)
+
+
+_affine.defvjp(_affine_fwd, _affine_bwd)
+
+
+def _lindley_scan(a, m):
+    def f(c, am):
+        c = jnp.maximum(0.0, am[1] * c + am[0])
+        return c, c
+
+    return scan_x(f, jnp.zeros_like(a[..., 0]), (a, m))
+
+
+@jax.custom_vjp
 def _lindley(a, m):
     """c(x) = max(0, m(x) c(x-1) + a(x)) along the last axis (m >= 0), c(-1) = 0.
 
     On binary ``m`` (0 resets) it is the exact Lindley recursion of
     :func:`jaxca.forces._lindley`.
     """
+    return _lindley_scan(a, m)
 
-    def f(c, am):
-        c = jnp.maximum(0.0, am[1] * c + am[0])
-        return c, c
 
-    return _scan_x(f, jnp.zeros_like(a[..., 0]), (a, m))
+def _lindley_fwd(a, m):
+    c = _lindley_scan(a, m)
+    return c, (a, m, c)
+
+
+def _lindley_bwd(res, g):
+    a, m, c = res
+    c_prev = _prev(c, False)
+    u = m * c_prev + a
+    # d max(0, u) / du: 1 above zero, 0 below, 1/2 at a tie (as jnp.maximum differentiates).
+    d = jnp.where(u > 0, 1.0, jnp.where(u == 0, 0.5, 0.0)).astype(c.dtype)
+    # Total adjoint of c(x): G(x) = g(x) + m(x+1) d(x+1) G(x+1); then du = d G.
+    big_g = _affine_scan(g, _next(m * d, False), True)
+    gu = d * big_g
+    return gu, gu * c_prev
+
+
+_lindley.defvjp(_lindley_fwd, _lindley_bwd)
 
 
 # ---------------------------------------------------------------- forces

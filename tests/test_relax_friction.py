@@ -136,3 +136,24 @@ def test_detached_gradient_is_finite_and_differs():
     det = relaxed_gradient(SCENE, {"tau": 0.05, "mu_floor": 0.25}, steps=60, detach_forces=True)
     assert np.isfinite(list(det["grad"].values())).all() and det["loss"] == full["loss"]
     assert det["grad"]["mu_floor"] != full["grad"]["mu_floor"]
+
+
+def test_hand_written_scan_gradients_equal_autodiff():
+    """The custom reverse-mode rules of the row recursions give autodiff's gradients (ties of max included)."""
+    from jaxca import relax_friction as rf
+
+    rng = np.random.default_rng(4)
+    for shape in [(9,), (4, 11)]:
+        a = jnp.asarray(rng.normal(size=shape), jnp.float32).at[..., 3].set(0.0)
+        beta = jnp.asarray(rng.random(shape), jnp.float32)
+        m = jnp.asarray((rng.random(shape) < 0.7) * rng.random(shape), jnp.float32)
+        weights = jnp.asarray(rng.normal(size=shape), jnp.float32)
+        cases = [(lambda x, y, r=r: rf._affine(x, y, r), lambda x, y, r=r: rf._affine_scan(x, y, r), a, beta)
+                 for r in (False, True)]
+        cases += [(rf._lindley, rf._lindley_scan, a, m), (rf._lindley, rf._lindley_scan, jnp.zeros(shape), m)]
+        for custom, plain, x, y in cases:
+            def loss(f):
+                return lambda x, y: jnp.sum(weights * jnp.sin(f(x, y)))
+            np.testing.assert_array_equal(custom(x, y), plain(x, y))
+            for g1, g2 in zip(jax.grad(loss(custom), (0, 1))(x, y), jax.grad(loss(plain), (0, 1))(x, y)):
+                np.testing.assert_allclose(g1, g2, rtol=1e-5, atol=1e-6)
