@@ -223,10 +223,10 @@ def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
     return step
 
 
-def ensemble_keys(seed: int, n: int):
-    """Keys of an n-member ensemble: member i uses ``fold_in(key(seed), i)``."""
+def ensemble_keys(seed: int, n: int, start: int = 0):
+    """Keys of members ``start .. start + n - 1`` of an ensemble: member i uses ``fold_in(key(seed), i)``."""
     base = jax.random.key(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n, dtype=jnp.uint32))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + n, dtype=jnp.uint32))
 
 
 @functools.lru_cache(maxsize=64)
@@ -338,11 +338,11 @@ def member_sharding(n: int, devices=None):
     """``NamedSharding`` of a leading member axis of size ``n`` over ``devices``.
 
     A one-axis :class:`jax.sharding.Mesh` named ``"members"`` over the given
-    devices (default: all of ``jax.devices()``).  Returns ``None`` when
+    devices (default: ``jax.local_devices()``).  Returns ``None`` when
     there is one device (nothing to shard) or ``n`` is not a multiple of the
     device count (callers pad first, see :func:`simulate`).
     """
-    devices = list(jax.devices() if devices is None else devices)
+    devices = list(jax.local_devices() if devices is None else devices)
     if len(devices) < 2 or n % len(devices):
         return None
     mesh = jax.sharding.Mesh(np.array(devices), ("members",))
@@ -360,7 +360,7 @@ def _pad_members(a, n_to):
 
 def _place(arrays, n, devices):
     """Pad every array's member axis to a multiple of the device count and shard it."""
-    devs = list(jax.devices() if devices is None else devices)
+    devs = list(jax.local_devices() if devices is None else devices)
     n_to = -(-n // len(devs)) * len(devs)
     sharding = member_sharding(n_to, devs)
     out = []
@@ -403,6 +403,7 @@ def simulate(
     progress: bool = False,
     backend: str = "dense",
     devices=None,
+    member_offset: int = 0,
 ) -> Result:
     """Run an ensemble until every member has settled, or ``max_steps``.
 
@@ -422,9 +423,14 @@ def simulate(
         random stream of :func:`step_bits`) or ``"packed"`` (gravity rules
         only, 32 members per uint32 word, about 15x faster on large
         ensembles; its own random stream, see :mod:`jaxca.packed`).
-      devices: devices to shard the ensemble over (default: all of
-        ``jax.devices()``); members (packed: groups of 32) are split over a
+      devices: devices to shard the ensemble over (default: all of this
+        process's ``jax.local_devices()``); members (packed: groups of 32) are split over a
         one-axis mesh with ``NamedSharding``.  Results do not depend on it.
+      member_offset: the first member's index in a larger ensemble: this
+        call runs members ``member_offset .. member_offset + seeds - 1`` of
+        the ensemble seeded ``seed``, exactly as one big run would (a
+        multiple of 32 on the packed backend).  This is how a sweep is split
+        over hosts (``docs/scaling.md``).
     """
     _check_shape(scene, rule)
     if backend not in BACKENDS:
@@ -437,10 +443,17 @@ def simulate(
                              "use backend='dense'")
         if keys is not None:
             raise ValueError("the packed backend derives its keys from seed; pass seed and seeds, not keys")
+    member_offset = _as_int("member_offset", member_offset, 0, 2**32)
+    if backend == "packed" and member_offset % 32:
+        raise ValueError(f"member_offset must be a multiple of 32 on the packed backend, got {member_offset}")
     if keys is None:
         seeds = _as_int("seeds", seeds, 1)
         seed = _as_int("seed", seed, 0, 2**32)  # keys are 32-bit: larger seeds would alias
         n = seeds
+        if member_offset + n > 2**32:
+            raise ValueError("member_offset + seeds must be at most 2**32 (member indices are 32-bit)")
+    elif member_offset:
+        raise ValueError("member_offset applies to seed and seeds, not to explicit keys")
     else:
         n = keys.shape[0]
     max_steps = _as_int("max_steps", max_steps, 0, 2**31 - 1)
@@ -457,10 +470,10 @@ def simulate(
     t0 = time.perf_counter()
     if backend == "packed":
         occ, steps, last_move, edge_hit = _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk,
-                                                           progress, devices)
+                                                           progress, devices, member_offset // 32)
     else:
         if keys is None:
-            keys = ensemble_keys(seed, n)
+            keys = ensemble_keys(seed, n, member_offset)
         occ, keys_, *pp = _place([occ0, keys] + [p[k] for k in sorted(p)], n, devices)
         p_ = dict(zip(sorted(p), pp))
         m = occ.shape[0]
@@ -489,7 +502,7 @@ def simulate(
     )
 
 
-def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, devices):
+def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, devices, first_group=0):
     """The packed backend of :func:`simulate`: returns ``(occ, steps, last_move, edge_hit)`` per member."""
     from jaxca import packed
 
@@ -501,7 +514,7 @@ def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, 
                              "(its 32 members per word share the geometry); use backend='dense' for a sweep")
         scalar[k] = jnp.float32(v[0])
     g = packed.n_groups(n)
-    words, gkeys = _place([packed.pack(occ0), packed.group_keys(seed, g)], g, devices)
+    words, gkeys = _place([packed.pack(occ0), packed.group_keys(seed, g, first_group)], g, devices)
     m = words.shape[0]
     run = packed.packed_runner(scene, rule)
     carry = (words, jnp.int32(0), jnp.full((m, packed.WORD), -1, jnp.int32), jnp.zeros((m,), jnp.uint32))

@@ -61,10 +61,10 @@ def n_groups(members: int) -> int:
     return -(-members // WORD)
 
 
-def group_keys(seed: int, groups: int):
-    """PRNG keys of groups ``0 .. groups-1`` of a packed ensemble seeded ``seed``."""
+def group_keys(seed: int, groups: int, start: int = 0):
+    """PRNG keys of groups ``start .. start + groups - 1`` of a packed ensemble seeded ``seed``."""
     base = jax.random.fold_in(jax.random.key(seed), _STREAM)
-    return jax.vmap(lambda g: jax.random.fold_in(base, g))(jnp.arange(groups, dtype=jnp.uint32))
+    return jax.vmap(lambda g: jax.random.fold_in(base, g))(jnp.arange(start, start + groups, dtype=jnp.uint32))
 
 
 def pack(occ: np.ndarray) -> np.ndarray:

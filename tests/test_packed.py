@@ -104,3 +104,15 @@ def test_packed_backend_rejects_what_it_cannot_run():
         simulate(lifted, MOORE, seeds=2, params={"lift_speed": [0.5, 1.0]}, backend="packed")
     with pytest.raises(ValueError, match="backend"):
         simulate(scene, MOORE, seeds=2, backend="bits")
+
+
+def test_split_ensemble_equals_one_run():
+    """member_offset: two halves of an ensemble (as two hosts would run them) equal one run, both backends."""
+    scene = scenes.cylinder(9, 7, margin=10)
+    for backend, n in (("packed", 64), ("dense", 8)):
+        whole = simulate(scene, MOORE, seeds=2 * n, seed=9, backend=backend)
+        parts = [simulate(scene, MOORE, seeds=n, seed=9, backend=backend, member_offset=k * n) for k in (0, 1)]
+        np.testing.assert_array_equal(whole.occ, np.concatenate([r.occ for r in parts]))
+        np.testing.assert_array_equal(whole.settle_step, np.concatenate([r.settle_step for r in parts]))
+    with pytest.raises(ValueError, match="multiple of 32"):
+        simulate(scene, MOORE, seeds=32, backend="packed", member_offset=16)
