@@ -7,12 +7,16 @@ Modules follow the paper ("Analysis of granular flow by cellular automata"):
 * :mod:`jaxca.forces` -- the force pass: loads N, pushes H, F = mu N (Section 4);
 * :mod:`jaxca.tilt` -- the tilt test of the friction measurement (Section 3.2);
 * :mod:`jaxca.sweeps` -- crest against a traced parameter;
-* :mod:`jaxca.engine` -- the synchronous propose / accept / commit update;
+* :mod:`jaxca.engine` -- the synchronous propose / accept / commit update,
+  ``simulate`` (ensembles, sharded over devices);
+* :mod:`jaxca.packed` -- the bit-sliced backend: 32 ensemble members per word;
 * :mod:`jaxca.scenes` -- the pipe-lift cylinder (Fig. 9) and the hourglass
   (Figs. 2, 3);
 * :mod:`jaxca.metrics` -- crest width, height and profile (Table 5);
 * :mod:`jaxca.relax` -- the mean-field (expected-flux) relaxation, soft crest metrics;
-* :mod:`jaxca.reference` -- a slow NumPy reference used by the tests.
+* :mod:`jaxca.reference` -- a slow NumPy reference used by the tests;
+* :mod:`jaxca.baseline` -- batched NumPy implementations, the bench's baselines;
+* :mod:`jaxca.bench` -- the benchmark harness (``python -m jaxca bench``).
 """
 from jaxca.engine import Result, State, ensemble_keys, make_step, simulate
 from jaxca.lattice import CELL_MM, cells_to_mm, mm_to_cells

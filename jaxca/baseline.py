@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxca.forces import PUSH_K
-from jaxca.rules.friction import CARRY_TOL
+from jaxca.rules.friction import CARRY_TOL, FRICTION
 
 
 def _shift(a, dz, dx, fill):
@@ -40,6 +40,15 @@ def _shift(a, dz, dx, fill):
 # --------------------------------------------------------------------------- Moore (Table 2)
 
 
+def _moore_masks(occ, blocked, coin):
+    """Table 2 rows as bool masks ``(down, lower_left, lower_right)`` of B lattices."""
+    below, dl, dr = _shift(blocked, -1, 0, True), _shift(blocked, -1, -1, True), _shift(blocked, -1, 1, True)
+    left, right = _shift(blocked, 0, -1, True), _shift(blocked, 0, 1, True)
+    side = occ & below
+    prefer_left = (right & ~left) | ((left == right) & coin)
+    return occ & ~below, side & ~dl & (dr | prefer_left), side & ~dr & (dl | ~prefer_left)
+
+
 def moore_step(occ, solid, coin):
     """One synchronous Moore step of B members.
 
@@ -49,15 +58,7 @@ def moore_step(occ, solid, coin):
       coin: bool ``(B, nz, nx)``: a grain's row-2 coin, and at a vacant cell
         the tie-break between its lower-left (heads) and lower-right movers.
     """
-    blocked = occ if solid is None else occ | solid
-    below, dl, dr = _shift(blocked, -1, 0, True), _shift(blocked, -1, -1, True), _shift(blocked, -1, 1, True)
-    left, right = _shift(blocked, 0, -1, True), _shift(blocked, 0, 1, True)
-    down = occ & ~below
-    side = occ & below
-    both_or_none = left == right
-    prefer_left = (right & ~left) | (both_or_none & coin)
-    go_left = side & ~dl & (dr | prefer_left)
-    go_right = side & ~dr & (dl | ~prefer_left)
+    down, go_left, go_right = _moore_masks(occ, occ if solid is None else occ | solid, coin)
     in_down = _shift(down, 1, 0, False)
     in_left = _shift(go_left, 1, 1, False) & ~in_down
     in_right = _shift(go_right, 1, -1, False) & ~in_down
@@ -214,8 +215,8 @@ def _no_squeezed(member, end, squeezed):
     return np.take_along_axis(counts, end, axis=-1) == 0
 
 
-FRICTION_MOVES = ((-1, 0), (-1, -1), (-1, 1), (0, 1), (0, -1))
-FRICTION_RANKS = (0, 1, 1, 2, 2)
+FRICTION_MOVES = FRICTION.moves  # 1 down, 2 lower left, 3 lower right, 4 slide +x, 5 slide -x
+FRICTION_RANKS = FRICTION.ranks
 
 
 def _field(bits, spec):
@@ -240,12 +241,8 @@ def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
         return _shift(blocked, dz, dx, True)
 
     coin = (_field(bits, coin_spec) & np.uint32(1)).astype(bool)
-    below, dl, dr, left, right = at(-1, 0), at(-1, -1), at(-1, 1), at(0, -1), at(0, 1)
-    down = occ & ~below
-    side = occ & below
-    prefer_left = (right & ~left) | ((left == right) & coin)
-    go_left = side & ~dl & (dr | prefer_left)
-    go_right = side & ~dr & (dl | ~prefer_left)
+    left, right = at(0, -1), at(0, 1)
+    down, go_left, go_right = _moore_masks(occ, blocked, coin)
     gravity = np.where(down, 1, np.where(go_left, 2, np.where(go_right, 3, 0)))
     f = force_pass(occ, solid, mu_grain, mu_floor, mu_wall)
     push_r = f["at_rest"] & ((f["carry_right"] > 0) | (f["push"] > 0))

@@ -91,8 +91,8 @@ def _dense_runner_call(scene, rule, n, steps, params=None, seed=0):
     keys = engine.ensemble_keys(seed, n)
     p = engine.resolve_params(scene, rule, params, n)
     occ = jnp.asarray(_init(scene, n))
-    args = (occ, keys, p, jnp.int32(0), jnp.full((n,), -1, jnp.int32), jnp.zeros((n,), bool), jnp.int32(steps))
-    return lambda: run(*args)
+    t, last_move, edge_hit = engine.start_carry(n)
+    return lambda: run(occ, keys, p, t, last_move, edge_hit, jnp.int32(steps))
 
 
 def _packed_runner_call(scene, rule, n, steps, seed=0):
@@ -100,9 +100,8 @@ def _packed_runner_call(scene, rule, n, steps, seed=0):
     g = packed.n_groups(n)
     words = jnp.asarray(packed.pack(_init(scene, n)))
     gk = packed.group_keys(seed, g)
-    args = (words, gk, {}, jnp.int32(0), jnp.full((g, packed.WORD), -1, jnp.int32), jnp.zeros((g,), jnp.uint32),
-            jnp.int32(steps))
-    return lambda: run(*args)
+    t, last_move, edge_hit = packed.start_carry(g)
+    return lambda: run(words, gk, {}, t, last_move, edge_hit, jnp.int32(steps))
 
 
 def rule_cases(cfg, say=print):
@@ -226,6 +225,57 @@ def needs_cases(cfg, say=print):
     return out
 
 
+def memory_case(cfg, say=print):
+    """Bytes per seed of the compiled runners (XLA's arguments + outputs + temporaries), cylinder 14 x 105."""
+    scene = cylinder_scene()
+    n = cfg["settle_seeds"]
+    rows = []
+    for rule, backend in ((FRICTION, "dense"), (MOORE, "dense"), (MOORE, "packed")):
+        if backend == "packed":
+            g = packed.n_groups(n)
+            args = (jnp.zeros((g, *scene.shape), jnp.uint32), packed.group_keys(0, g), {}, *packed.start_carry(g),
+                    jnp.int32(1))
+            run = packed.packed_runner(scene, rule)
+        else:
+            args = (jnp.zeros((n, *scene.shape), bool), engine.ensemble_keys(0, n),
+                    engine.resolve_params(scene, rule, None, n), *engine.start_carry(n), jnp.int32(1))
+            run = engine._runner(scene, rule)
+        m = run.lower(*args).compile().memory_analysis()
+        total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+        rows.append({"rule": rule.name, "backend": backend, "seeds": n, "bytes": int(total),
+                     "bytes_per_seed": total / n})
+        say(f"  memory, {rule.name} ({backend}): {total / n / 1024:.1f} KiB per seed")
+    return rows
+
+
+SHARD_SCRIPT = """
+import json, jax, numpy as np
+from jaxca import engine
+from jaxca.bench import cylinder_scene, timed
+from jaxca.rules import FRICTION, MOORE
+sc, out = cylinder_scene(), {}
+for name, rule, n, steps, backend in (("friction", FRICTION, 1024, 4, "dense"), ("moore", MOORE, 4096, 40, "packed")):
+    for devs in (jax.devices()[:1], jax.devices()):
+        res, wall = timed(lambda: engine.simulate(sc, rule, seeds=n, max_steps=steps, backend=backend, devices=devs))
+        out[f"{name}/{len(devs)}"] = {"seeds": n, "steps": res.steps,
+                                      "cells_per_s": n * int(np.prod(sc.shape)) * res.steps / wall}
+print(json.dumps(out))
+"""
+
+
+def sharding_case(say=print, devices=2):
+    """``simulate`` on 1 and on ``devices`` CPU devices (a fresh process with forced host devices)."""
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the sharding case failed: {proc.stderr.strip()[-500:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name in ("friction", "moore"):
+        one, many = out[f"{name}/1"]["cells_per_s"], out[f"{name}/{devices}"]["cells_per_s"]
+        say(f"  {name}: {one:.3g} cells/s on 1 device, {many:.3g} on {devices} ({many / one:.2f}x)")
+    return {"devices": devices, "runs": out}
+
+
 def main_job_case(say=print):
     """``python -m calibrate fit`` in a fresh process, and where its time goes."""
     with tempfile.TemporaryDirectory() as d:
@@ -265,7 +315,10 @@ def run_bench(quick=False, progress=True):
     rep["relaxed"] = relaxed_case(cfg, say)
     say("compute only what is needed:")
     rep["needs"] = needs_cases(cfg, say)
+    rep["memory"] = memory_case(cfg, say)
     if cfg["main_job"]:
+        say("sharding over CPU devices (simulate, fresh process):")
+        rep["sharding"] = sharding_case(say)
         say("main job:")
         rep["main_job"] = main_job_case(say)
     rep["wall_s"] = time.perf_counter() - t0
@@ -305,6 +358,14 @@ def markdown(rep) -> str:
     lines.append(f"- domain from the run-out bound: {d['runout']['shape'][1]} columns instead of "
                  f"{d['fixed']['shape'][1]}, {d['saving']:.2f}x faster for a settled {d['seeds']}-seed Moore run "
                  f"(packed), no edge hit: {not d['runout']['edge_hit']}.")
+    lines += ["", "Memory of the compiled runners (XLA arguments, outputs and temporaries): " + "; ".join(
+        f"{m['rule']} ({m['backend']}) {m['bytes_per_seed'] / 1024:.1f} KiB per seed" for m in rep["memory"]) + "."]
+    if rep.get("sharding"):
+        runs, d = rep["sharding"]["runs"], rep["sharding"]["devices"]
+        parts = [f"{k} {runs[f'{k}/1']['cells_per_s']:.3g} -> {runs[f'{k}/{d}']['cells_per_s']:.3g} cells/s"
+                 for k in ("friction", "moore")]
+        lines += ["", f"`simulate` on 1 and {d} CPU devices (forced host devices, one process): "
+                      + "; ".join(parts) + "."]
     if rep.get("main_job"):
         j = rep["main_job"]
         lines += ["", f"Main job (`{j['command']}`): {j['wall_s']:.1f} s end to end: start-up and imports "

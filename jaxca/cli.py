@@ -261,6 +261,7 @@ def run_simulate(args) -> dict:
     out = {
         "scene": scene.name,
         "rule": rule.name,
+        "backend": args.backend,
         "seeds": args.seeds,
         "seed": args.seed,
         "shape_cells": list(scene.shape),

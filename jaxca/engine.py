@@ -229,6 +229,11 @@ def ensemble_keys(seed: int, n: int, start: int = 0):
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + n, dtype=jnp.uint32))
 
 
+def start_carry(m: int):
+    """``(t, last_move, edge_hit)`` at the start of a run of ``m`` members (the runner's loop state)."""
+    return jnp.int32(0), jnp.full((m,), -1, jnp.int32), jnp.zeros((m,), bool)
+
+
 @functools.lru_cache(maxsize=64)
 def _runner(scene: Scene, rule: GravityRule):
     """Jitted chunk runner for (scene, rule); everything traced is an argument."""
@@ -358,15 +363,36 @@ def _pad_members(a, n_to):
     return jnp.concatenate([a] * reps)[:n_to] if isinstance(a, jax.Array) else np.concatenate([a] * reps)[:n_to]
 
 
+def check_devices(devices) -> list:
+    """``devices`` as a non-empty list of this process's devices (default all of them), or a ``ValueError``."""
+    local = jax.local_devices()
+    if devices is None:
+        return list(local)
+    try:
+        devs = list(devices)
+    except TypeError:
+        raise ValueError(f"devices must be a list of JAX devices, got {devices!r}") from None
+    if not devs:
+        raise ValueError("devices must name at least one device")
+    for d in devs:
+        if not isinstance(d, jax.Device):
+            raise ValueError(f"devices must be JAX devices (e.g. jax.local_devices()[:2]), got {d!r}")
+        if d not in local:
+            raise ValueError(f"device {d} is not one of this process's devices {local}")
+    if len(set(devs)) != len(devs):
+        raise ValueError("devices lists a device twice")
+    return devs
+
+
 def _place(arrays, n, devices):
-    """Pad every array's member axis to a multiple of the device count and shard it."""
-    devs = list(jax.local_devices() if devices is None else devices)
+    """Pad every array's member axis to a multiple of the device count and shard it (or put it on the one device)."""
+    devs = check_devices(devices)
     n_to = -(-n // len(devs)) * len(devs)
     sharding = member_sharding(n_to, devs)
     out = []
     for a in arrays:
         a = _pad_members(a, n_to)
-        out.append(jax.device_put(a, sharding) if sharding is not None else jax.device_put(a))
+        out.append(jax.device_put(a, sharding if sharding is not None else devs[0]))
     return out
 
 
@@ -421,8 +447,9 @@ def simulate(
       progress: print progress to stderr.
       backend: ``"dense"`` (any rule; one bool per cell and member; the
         random stream of :func:`step_bits`) or ``"packed"`` (gravity rules
-        only, 32 members per uint32 word, about 15x faster on large
-        ensembles; its own random stream, see :mod:`jaxca.packed`).
+        only, 32 members per uint32 word, much faster on large
+        ensembles: 30x the dense backend and 16x batched NumPy at 1024
+        seeds on this CPU; its own random stream, see :mod:`jaxca.packed`).
       devices: devices to shard the ensemble over (default: all of this
         process's ``jax.local_devices()``); members (packed: groups of 32) are split over a
         one-axis mesh with ``NamedSharding``.  Results do not depend on it.
@@ -477,7 +504,7 @@ def simulate(
         occ, keys_, *pp = _place([occ0, keys] + [p[k] for k in sorted(p)], n, devices)
         p_ = dict(zip(sorted(p), pp))
         m = occ.shape[0]
-        carry = (occ, jnp.int32(0), jnp.full((m,), -1, jnp.int32), jnp.zeros((m,), bool))
+        carry = (occ, *start_carry(m))
         run = _runner(scene, rule)
 
         def chunk_run(occ, t, last_move, edge_hit, stop):
@@ -517,7 +544,7 @@ def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, 
     words, gkeys = _place([packed.pack(occ0), packed.group_keys(seed, g, first_group)], g, devices)
     m = words.shape[0]
     run = packed.packed_runner(scene, rule)
-    carry = (words, jnp.int32(0), jnp.full((m, packed.WORD), -1, jnp.int32), jnp.zeros((m,), jnp.uint32))
+    carry = (words, *packed.start_carry(m))
 
     def chunk_run(words, t, last_move, edge_hit, stop):
         return run(words, gkeys, scalar, t, last_move, edge_hit, stop)

@@ -10,7 +10,8 @@ so it runs on bool cells and on words alike.
 
 **Layout.**  ``words``: uint32 ``(G, *shape)``, ``G = ceil(B / 32)``; member
 ``i`` of the ensemble is bit ``i % 32`` of group ``i // 32``.  The last group
-is padded with copies of the scene's initial grains; they are dropped.
+is padded with empty lattices, which never move: they change no result,
+not even the number of steps run.
 
 **Randomness.**  At step ``t`` group ``g`` draws one uint32 per cell from
 ``fold_in(group_key(seed, g), t)`` (threefry, as everywhere in jaxca;
@@ -49,12 +50,16 @@ WORD = 32
 """Members per word."""
 
 ONES = 0xFFFFFFFF
-_STREAM = 0x5EED0B17  # folded into the seed's key: packed groups never share a key with dense members
+_STREAM = 0x5EED0B17
+"""First word of the packed stream's root key ``[_STREAM, seed]``.  A dense
+ensemble's root is ``key(seed) = [0, seed]`` and its members' keys are
+threefry hashes of it, so the packed groups' keys are distinct from them."""
 
 
 def supports(rule: GravityRule) -> bool:
-    """Can ``rule`` run bit-sliced?  It needs :meth:`move_masks` and ranks (0, 1, 1)."""
-    return type(rule).move_masks is not GravityRule.move_masks and tuple(rule.ranks) == (0, 1, 1)
+    """Can ``rule`` run bit-sliced?  It needs :meth:`move_masks`, three moves and ranks (0, 1, 1)."""
+    return (type(rule).move_masks is not GravityRule.move_masks and len(rule.moves) == 3
+            and tuple(rule.ranks) == (0, 1, 1))
 
 
 def n_groups(members: int) -> int:
@@ -63,17 +68,17 @@ def n_groups(members: int) -> int:
 
 def group_keys(seed: int, groups: int, start: int = 0):
     """PRNG keys of groups ``start .. start + groups - 1`` of a packed ensemble seeded ``seed``."""
-    base = jax.random.fold_in(jax.random.key(seed), _STREAM)
+    base = jax.random.wrap_key_data(jnp.array([_STREAM, seed], jnp.uint32), impl="threefry2x32")
     return jax.vmap(lambda g: jax.random.fold_in(base, g))(jnp.arange(start, start + groups, dtype=jnp.uint32))
 
 
 def pack(occ: np.ndarray) -> np.ndarray:
-    """bool ``(B, *shape)`` -> uint32 ``(ceil(B/32), *shape)``; the padding bits are copies of member 0."""
+    """bool ``(B, *shape)`` -> uint32 ``(ceil(B/32), *shape)``; the padding bits are empty lattices."""
     occ = np.asarray(occ, bool)
     b = occ.shape[0]
     g = n_groups(b)
     if g * WORD != b:
-        occ = np.concatenate([occ, np.broadcast_to(occ[:1], (g * WORD - b, *occ.shape[1:]))])
+        occ = np.concatenate([occ, np.zeros((g * WORD - b, *occ.shape[1:]), bool)])
     # Members last, 8 per byte (bit j = member j), four bytes per little-endian uint32.
     lanes = np.moveaxis(occ.reshape(g, WORD, *occ.shape[1:]), 1, -1)
     byts = np.packbits(lanes, axis=-1, bitorder="little")  # (g, *shape, 4)
@@ -127,6 +132,11 @@ def step_coins(gkeys, t, shape):
     """
     with jax.threefry_partitionable(False):
         return jax.vmap(lambda k: jax.random.bits(jax.random.fold_in(k, t), shape, jnp.uint32))(gkeys)
+
+
+def start_carry(groups: int):
+    """``(t, last_move, edge_hit)`` at the start of a packed run: int32 ``(G, 32)`` and uint32 ``(G,)``."""
+    return jnp.int32(0), jnp.full((groups, WORD), -1, jnp.int32), jnp.zeros((groups,), jnp.uint32)
 
 
 def _or_reduce(x, axes):

@@ -71,6 +71,8 @@ from jaxca.rules.friction import CARRY_TOL
 # is one more sequential walk (the recursion transposed), where autodiff of
 # the scan would store and replay every step's residuals.  Their gradients
 # equal autodiff's (tests/test_relax_friction.py), ties of the max included.
+# (A custom_vjp has no forward mode: differentiate the twin with jax.grad or
+# jax.vjp, not jax.jvp or jax.jacfwd.)
 
 
 def _affine_scan(alpha, beta, reverse):
@@ -111,10 +113,11 @@ def _affine_bwd(reverse, res, g):
 _affine.defvjp(_affine_fwd, _affine_bwd)
 
 
-def _lindley_scan(a, m):
+def _lindley_scan(a, m, with_u=False):
     def f(c, am):
-        c = jnp.maximum(0.0, am[1] * c + am[0])
-        return c, c
+        u = am[1] * c + am[0]
+        c = jnp.maximum(0.0, u)
+        return c, ((c, u) if with_u else c)
 
     return scan_x(f, jnp.zeros_like(a[..., 0]), (a, m))
 
@@ -130,14 +133,13 @@ def _lindley(a, m):
 
 
 def _lindley_fwd(a, m):
-    c = _lindley_scan(a, m)
-    return c, (a, m, c)
+    c, u = _lindley_scan(a, m, with_u=True)
+    return c, (m, c, u)
 
 
 def _lindley_bwd(res, g):
-    a, m, c = res
+    m, c, u = res  # u: the forward pass's own argument of the max, so ties are read exactly
     c_prev = _prev(c, False)
-    u = m * c_prev + a
     # d max(0, u) / du: 1 above zero, 0 below, 1/2 at a tie (as jnp.maximum differentiates).
     d = jnp.where(u > 0, 1.0, jnp.where(u == 0, 0.5, 0.0)).astype(c.dtype)
     # Total adjoint of c(x): G(x) = g(x) + m(x+1) d(x+1) G(x+1); then du = d G.

@@ -92,3 +92,11 @@ def test_bad_friction_input_one_line(argv):
     p = subprocess.run([sys.executable, "-m", "jaxca", *argv, "--quiet"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_simulate_packed_backend(capsys):
+    out = run_json(capsys, "--seeds", "64", "--width-cells", "11", "--height-cells", "6", "--backend", "packed")
+    assert out["backend"] == "packed" and out["settled"] and out["mass_conserved"]
+    assert out["height_mm"]["mean"] == 6 * 3.5
+    assert main(["simulate", "--quiet", "--rule", "friction", "--backend", "packed"]) == 2
+    assert "gravity rules only" in capsys.readouterr().err

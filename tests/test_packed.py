@@ -11,6 +11,13 @@ from jaxca.rules import FRICTION, MOORE, NEUMANN
 from test_engine import random_scene
 
 
+def test_member_layout_is_bit_i_mod_32_of_group_i_div_32():
+    occ = np.zeros((70, 2, 3), bool)
+    occ[37, 1, 2] = True  # member 37 -> group 1, bit 5
+    words = packed.pack(occ)
+    assert words[1, 1, 2] == 1 << 5 and np.count_nonzero(words) == 1
+
+
 def test_pack_unpack_roundtrip(rng):
     for b in (1, 31, 32, 33, 70):
         occ = rng.random((b, 5, 7)) < 0.5
@@ -49,24 +56,34 @@ def test_packed_step_equals_cell_by_cell_reference(rule, rng):
     assert checked >= 100
 
 
-def test_packed_run_replays_with_numpy_baseline():
-    """The jitted runner (coins, pipe schedule, settling) against a NumPy replay of the same coins."""
-    scene = scenes.cylinder(7, 6, margin=8, lift_speed=0.5)
+@pytest.mark.parametrize("lifted", [True, False], ids=["pipe-lift", "narrow-floor"])
+def test_packed_run_replays_with_numpy_baseline(lifted):
+    """The jitted runner (coins, pipe schedule, settling, edge flags) against a NumPy replay of the same coins."""
+    from jaxca.lattice import side_edge_mask
+
+    # The narrow floor is below the run-out bound: some members (not all) reach its edges.
+    scene = scenes.cylinder(7, 6, margin=8, lift_speed=0.5) if lifted else scenes.cylinder(9, 8, margin=5)
     b, seed = 37, 11
     res = simulate(scene, MOORE, seeds=b, seed=seed, backend="packed", max_steps=200, chunk=16)
     assert res.all_settled and res.mass_conserved
+    assert lifted or 0 < res.edge_hit.sum() < b
     keys = packed.group_keys(seed, packed.n_groups(b))
     occ = np.broadcast_to(scene.init, (b, *scene.shape)).copy()
     rows = np.arange(scene.shape[0])[:, None]
     last = np.full(b, -1)
+    edge = side_edge_mask(scene.shape) & ~scene.solid
+    hit = np.zeros(b, bool)
     for t in range(res.steps):
-        solid = scene.solid | (scene.pipe & (rows >= np.float32(0.5) * np.float32(t)))
+        solid = scene.solid | (scene.pipe & (rows >= np.float32(0.5) * np.float32(t))) if lifted else None
         coins = packed.unpack(np.asarray(packed.step_coins(keys, jnp.int32(t), scene.shape)), b)
         new = baseline.moore_step(occ, solid, coins)
         last = np.where((new != occ).any(axis=(1, 2)), t, last)
+        hit |= (new & edge).any(axis=(1, 2))
         occ = new
     np.testing.assert_array_equal(res.occ, occ)
     np.testing.assert_array_equal(res.settle_step, last + 1)
+    np.testing.assert_array_equal(res.edge_hit, hit)
+    assert res.steps == last.max() + 2  # padding members never move: the run stops right after the last real move
 
 
 def test_member_independent_of_ensemble_size_and_reproducible():
@@ -104,6 +121,9 @@ def test_packed_backend_rejects_what_it_cannot_run():
         simulate(lifted, MOORE, seeds=2, params={"lift_speed": [0.5, 1.0]}, backend="packed")
     with pytest.raises(ValueError, match="backend"):
         simulate(scene, MOORE, seeds=2, backend="bits")
+    for bad in ([], ["cpu"], jax.local_devices() * 2):
+        with pytest.raises(ValueError, match="device"):
+            simulate(scene, MOORE, seeds=2, devices=bad)
 
 
 def test_split_ensemble_equals_one_run():
