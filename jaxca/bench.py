@@ -357,7 +357,7 @@ def markdown(rep) -> str:
     d = nd["domain"]
     lines.append(f"- domain from the run-out bound: {d['runout']['shape'][1]} columns instead of "
                  f"{d['fixed']['shape'][1]}, {d['saving']:.2f}x faster for a settled {d['seeds']}-seed Moore run "
-                 f"(packed), no edge hit: {not d['runout']['edge_hit']}.")
+                 f"(packed), edge hit: {'yes' if d['runout']['edge_hit'] else 'no'}.")
     lines += ["", "Memory of the compiled runners (XLA arguments, outputs and temporaries): " + "; ".join(
         f"{m['rule']} ({m['backend']}) {m['bytes_per_seed'] / 1024:.1f} KiB per seed" for m in rep["memory"]) + "."]
     if rep.get("sharding"):
