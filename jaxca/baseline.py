@@ -27,14 +27,52 @@ from jaxca.forces import PUSH_K
 from jaxca.rules.friction import CARRY_TOL, FRICTION
 
 
+def _shift_nd(a, offset, fill):
+    """``b[..., c] = a[..., c + offset]`` over the last ``len(offset)`` axes, ``fill`` outside (batched)."""
+    out = np.full_like(a, fill)
+    src, dst = [], []
+    for o, n in zip(offset, a.shape[a.ndim - len(offset):]):
+        src.append(slice(o, n) if o >= 0 else slice(0, n + o))
+        dst.append(slice(0, n - o) if o >= 0 else slice(-o, n))
+    out[(Ellipsis, *dst)] = a[(Ellipsis, *src)]
+    return out
+
+
 def _shift(a, dz, dx, fill):
     """``b[..., z, x] = a[..., z + dz, x + dx]``, ``fill`` outside (2D lattice, batched)."""
-    nz, nx = a.shape[-2:]
-    out = np.full_like(a, fill)
-    zs, zd = (slice(dz, nz), slice(0, nz - dz)) if dz >= 0 else (slice(0, nz + dz), slice(-dz, nz))
-    xs, xd = (slice(dx, nx), slice(0, nx - dx)) if dx >= 0 else (slice(0, nx + dx), slice(-dx, nx))
-    out[..., zd, xd] = a[..., zs, xs]
-    return out
+    return _shift_nd(a, (dz, dx), fill)
+
+
+def _accept(choice, moves, ranks, prio):
+    """Engine step 2 (:func:`jaxca.engine.accept`) for B lattices: accepted source masks per move.
+
+    Lowest rank first, then the largest priority drawn at the target, then the lower move index.
+    """
+    incoming = [_shift_nd(choice == m + 1, tuple(-o for o in d), False) for m, d in enumerate(moves)]
+    best_rank = np.full(choice.shape, len(moves))
+    for inc, r in zip(incoming, ranks):
+        best_rank = np.minimum(best_rank, np.where(inc, r, len(moves)))
+    eligible = [inc & (best_rank == r) for inc, r in zip(incoming, ranks)]
+    best_prio = np.zeros(choice.shape, np.uint32)
+    for e, pr in zip(eligible, prio):
+        if pr is not None:
+            best_prio = np.maximum(best_prio, np.where(e, pr, np.uint32(0)))
+    taken = np.zeros(choice.shape, bool)
+    accepted = []
+    for m, (d, e) in enumerate(zip(moves, eligible)):
+        win = e & ~taken if prio[m] is None else e & (prio[m] == best_prio) & ~taken
+        taken |= win
+        accepted.append(_shift_nd(win, d, False))
+    return accepted
+
+
+def _commit(occ, movers, moves):
+    leaving = np.zeros(occ.shape, bool)
+    arriving = np.zeros(occ.shape, bool)
+    for mv, d in zip(movers, moves):
+        leaving |= mv
+        arriving |= _shift_nd(mv, tuple(-o for o in d), False)
+    return (occ & ~leaving) | arriving
 
 
 # --------------------------------------------------------------------------- Moore (Table 2)
@@ -257,35 +295,14 @@ def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
     head_r = in_r & (end_r == idx) & ok_r
     head_l = (in_l & (end_l == idx) & ok_l)[flip]
     choice = np.where(gravity > 0, gravity, np.where(head_r, 4, np.where(head_l, 5, 0)))
-    # Accept: lowest rank first, then the largest 15-bit priority drawn at the target, then the lower move.
-    incoming = [_shift(choice == m + 1, -dz, -dx, False) for m, (dz, dx) in enumerate(FRICTION_MOVES)]
-    best_rank = np.full(occ.shape, len(FRICTION_MOVES))
-    for inc, r in zip(incoming, FRICTION_RANKS):
-        best_rank = np.minimum(best_rank, np.where(inc, r, len(FRICTION_MOVES)))
-    prio = [None if s is None else _field(bits, s) for s in prio_spec]
-    eligible = [inc & (best_rank == r) for inc, r in zip(incoming, FRICTION_RANKS)]
-    best_prio = np.zeros(occ.shape, np.uint32)
-    for e, pr in zip(eligible, prio):
-        if pr is not None:
-            best_prio = np.maximum(best_prio, np.where(e, pr, np.uint32(0)))
-    taken = np.zeros(occ.shape, bool)
-    accepted = []
-    for m, ((dz, dx), e) in enumerate(zip(FRICTION_MOVES, eligible)):
-        win = e & ~taken if prio[m] is None else e & (prio[m] == best_prio) & ~taken
-        taken |= win
-        accepted.append(_shift(win, dz, dx, False))
+    prio = [None if sp is None else _field(bits, sp) for sp in prio_spec]
+    accepted = _accept(choice, FRICTION_MOVES, FRICTION_RANKS, prio)
     # Trains follow their accepted head; stacks ride on sliding grains.
     keep_r, keep_l = in_r & ok_r, in_l & ok_l
     go_r = keep_r & np.take_along_axis(accepted[3], end_r, axis=-1)
     go_l = (keep_l & np.take_along_axis(accepted[4][flip], end_l, axis=-1))[flip]
     go_r, go_l = _carry_stacks(occ, solid, accepted, go_r, go_l, f["contact_mu"], mu_grain)
-    movers = accepted[:3] + [go_r, go_l]
-    leaving = np.zeros(occ.shape, bool)
-    arriving = np.zeros(occ.shape, bool)
-    for mv, (dz, dx) in zip(movers, FRICTION_MOVES):
-        leaving |= mv
-        arriving |= _shift(mv, -dz, -dx, False)
-    return (occ & ~leaving) | arriving
+    return _commit(occ, accepted[:3] + [go_r, go_l], FRICTION_MOVES)
 
 
 def _run_claims(cand, train, free):
@@ -350,6 +367,69 @@ def friction_run(init, solid, steps, rng, mu_grain, mu_floor, mu_wall, layout):
     for t in range(steps):
         bits = rng.integers(0, 2**32, size=(planes, *occ.shape), dtype=np.uint32)
         new = friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout)
+        if np.array_equal(new, occ):
+            return new, t + 1
+        occ = new
+    return occ, steps
+
+
+# --------------------------------------------------------------------------- Moore on a cubic lattice (3D)
+
+EDGES_3D = ((-1, -1, 0), (-1, 1, 0), (-1, 0, -1), (-1, 0, 1))
+CORNERS_3D = ((-1, -1, -1), (-1, -1, 1), (-1, 1, -1), (-1, 1, 1))
+MOVES_3D = ((-1, 0, 0),) + EDGES_3D + CORNERS_3D
+RANKS_3D = (0, 1, 1, 1, 1, 2, 2, 2, 2)
+
+
+def _pick(eligible, u):
+    k = sum(e.astype(np.uint32) for e in eligible)
+    r = (u * k) >> np.uint32(16)
+    out, before = [], np.zeros_like(k)
+    for e in eligible:
+        out.append(e & (before == r))
+        before = before + e.astype(np.uint32)
+    return out
+
+
+def moore3d_step(occ, solid, bits, layout):
+    """One step of the 3D Moore rule (:mod:`jaxca.rules.moore3d`) for B lattices ``(B, nz, nx, ny)``.
+
+    ``bits``: uint32 ``(planes, B, nz, nx, ny)`` in the layout of
+    :func:`jaxca.engine.bit_layout` (``layout``): a 16-bit ``u`` per cell for
+    the grain's own choice, then the acceptance priorities.
+    """
+    _, coin_spec, prio_spec = layout
+    blocked = occ if solid is None else occ | solid
+
+    def at(d):
+        return _shift_nd(blocked, d, True)
+
+    u = _field(bits, coin_spec)
+    down = occ & ~at((-1, 0, 0))
+    rest = occ & ~down
+    vac = [~at(d) for d in EDGES_3D]
+    side = {d: at((0, d[1], d[2])) for d in EDGES_3D}
+    pushed = [v & side[(-1, -d[1], -d[2])] & ~side[d] for v, d in zip(vac, EDGES_3D)]
+    any_pushed = pushed[0] | pushed[1] | pushed[2] | pushed[3]
+    any_edge = vac[0] | vac[1] | vac[2] | vac[3]
+    picks = _pick([rest & np.where(any_pushed, p, v) for p, v in zip(pushed, vac)], u)
+    picks += _pick([rest & ~at(d) & ~any_edge for d in CORNERS_3D], u)
+    choice = np.where(down, 1, 0)
+    for m, mask in enumerate(picks):
+        choice = np.where(mask, m + 2, choice)
+    prio = [None if sp is None else _field(bits, sp) for sp in prio_spec]
+    return _commit(occ, _accept(choice, MOVES_3D, RANKS_3D, prio), MOVES_3D)
+
+
+def moore3d_run(init, solid, steps, rng, layout):
+    """``steps`` 3D Moore steps of ``init`` (bool ``(B, nz, nx, ny)``), random planes from ``rng``.
+
+    Stops once no member moved in a step.  Returns ``(occ, steps_run)``.
+    """
+    occ = np.array(init, bool)
+    for t in range(steps):
+        bits = rng.integers(0, 2**32, size=(layout[0], *occ.shape), dtype=np.uint32)
+        new = moore3d_step(occ, solid, bits, layout)
         if np.array_equal(new, occ):
             return new, t + 1
         occ = new

@@ -8,6 +8,9 @@ measured in the same run:
   and 4096 seeds on the calibration's cylinder (14 x 105 cells), against the
   batched NumPy implementations of :mod:`jaxca.baseline` on the same
   ensemble, the same initial grains and the same number of steps.
+* **3D**: the Moore rule on a cubic lattice (:mod:`jaxca.rules.moore3d`)
+  on the 3D rice pipe (14 x 49 x 49 cells) against
+  :func:`jaxca.baseline.moore3d_step`.
 * **Relaxed model** (:mod:`jaxca.relax_friction`): forward and gradient
   cost per step.
 * **Compute only what is needed**: the wall term's and the force pass's
@@ -38,13 +41,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca import baseline, engine, packed, scenes
-from jaxca.rules import FRICTION, MOORE
+from jaxca.rules import FRICTION, MOORE, MOORE3D
 from jaxca.rules.friction import MEASURED_MU
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
-            repeat=3, relaxed_steps=150, settle_seeds=1024, main_job=True)
-QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), repeat=1, relaxed_steps=20,
-             settle_seeds=64, main_job=False)
+            seeds_3d=(1, 64, 256), steps_3d=10, repeat=3, relaxed_steps=150, settle_seeds=1024, main_job=True)
+QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), seeds_3d=(1, 8), steps_3d=3,
+             repeat=1, relaxed_steps=20, settle_seeds=64, main_job=False)
 
 
 def cylinder_scene():
@@ -80,7 +83,7 @@ def _case(name, rule, backend, n, steps, wall, base_wall, scene, **extra):
     rate = cells / wall
     base_rate = cells / base_wall if base_wall else None
     return {"name": name, "rule": rule, "backend": backend, "seeds": n, "steps": steps,
-            "cells": int(np.prod(scene.shape)), "wall_s": wall, "cells_per_s": rate,
+            "cells": int(np.prod(scene.shape)), "shape": list(scene.shape), "wall_s": wall, "cells_per_s": rate,
             "baseline": "numpy-batched", "baseline_wall_s": base_wall, "baseline_cells_per_s": base_rate,
             "ratio": rate / base_rate if base_rate else None, **extra}
 
@@ -132,6 +135,17 @@ def rule_cases(cfg, say=print):
         out, wall = timed(_dense_runner_call(scene, FRICTION, n, steps), rep)
         _check_ran(out, ran, steps)
         cases.append(_case(f"friction/dense/{n}", "friction", "dense", n, steps, wall, base, scene))
+        say(_line(cases[-1]))
+    scene3 = scenes.cylinder3d()
+    layout3 = engine.bit_layout(MOORE3D.coin_bits, MOORE3D.ranks)
+    for n in cfg["seeds_3d"]:
+        steps = cfg["steps_3d"]
+        rng = np.random.default_rng(0)
+        init = _init(scene3, n)
+        (_, ran), base = timed(lambda: baseline.moore3d_run(init, None, steps, rng, layout3), 1, warmup=False)
+        out, wall = timed(_dense_runner_call(scene3, MOORE3D, n, steps), rep)
+        _check_ran(out, ran, steps)
+        cases.append(_case(f"moore3d/dense/{n}", "moore3d", "dense", n, steps, wall, base, scene3))
         say(_line(cases[-1]))
     return cases
 
@@ -252,7 +266,7 @@ SHARD_SCRIPT = """
 import json, jax, numpy as np
 from jaxca import engine
 from jaxca.bench import cylinder_scene, timed
-from jaxca.rules import FRICTION, MOORE
+from jaxca.rules import FRICTION, MOORE, MOORE3D
 sc, out = cylinder_scene(), {}
 for name, rule, n, steps, backend in (("friction", FRICTION, 1024, 4, "dense"), ("moore", MOORE, 4096, 40, "packed")):
     for devs in (jax.devices()[:1], jax.devices()):
@@ -330,11 +344,12 @@ def markdown(rep) -> str:
     m = rep["machine"]
     lines = [f"Machine: {m['processor']}, {m['cpus']} CPUs, {m['platform']}; devices {', '.join(m['devices'])}; "
              f"JAX {m['jax']}, NumPy {m['numpy']}, Python {m['python']}." + (" Quick run." if rep["quick"] else ""),
-             "", "| rule | backend | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
-             "|---|---|---|---|---|---|---|"]
+             "", "| rule | backend | lattice | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
+             "|---|---|---|---|---|---|---|---|"]
     for c in rep["cases"]:
-        lines.append(f"| {c['rule']} | {c['backend']} | {c['seeds']} | {c['steps']} | {c['cells_per_s']:.3g} | "
-                     f"{c['baseline_cells_per_s']:.3g} | {c['ratio']:.1f}x |")
+        lattice = " x ".join(str(v) for v in c.get("shape", []))
+        lines.append(f"| {c['rule']} | {c['backend']} | {lattice} | {c['seeds']} | {c['steps']} | "
+                     f"{c['cells_per_s']:.3g} | {c['baseline_cells_per_s']:.3g} | {c['ratio']:.1f}x |")
     r = rep["relaxed"]
     lines += ["", f"Relaxed model, T = {r['steps']} steps: forward {r['forward_s'] * 1e3:.1f} ms "
                   f"({r['forward_s_per_step'] * 1e3:.3f} ms per step), value and gradient "

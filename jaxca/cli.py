@@ -66,9 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--scene", choices=sorted(scenes.SCENES), default="cylinder",
                    help="cylinder: pipe-lift collapse (Fig. 9); hourglass: Figs. 2-3;"
-                        " tilt: onset angle of sliding on a tilted plane (friction rule)")
+                        " tilt: onset angle of sliding on a tilted plane (friction rule);"
+                        " cylinder3d: the 71.5 x 50 mm pipe on a cubic lattice (moore3d rule)")
     s.add_argument("--rule", choices=sorted(RULES), default="moore",
-                   help="neumann (Table 1), moore (Table 2), friction (Section 4: Moore + H > mu N)")
+                   help="neumann (Table 1), moore (Table 2; on a 3D scene the cubic-lattice rule moore3d), friction"
+                        " (Section 4: Moore + H > mu N)")
     s.add_argument("--seeds", type=_pos_int, default=256, help="ensemble size")
     s.add_argument("--seed", type=_seed, default=0, help="base seed; member i uses fold_in(key(seed), i)")
     s.add_argument("--width-cells", type=_pos_int, default=None,
@@ -191,6 +193,7 @@ _SCENE_FLAGS = {
     "cylinder": ("width_cells", "height_cells", "domain_width_cells", "lift_speed"),
     "tilt": ("tilt_substrate", "tilt_layers"),
     "hourglass": (),
+    "cylinder3d": (),
 }
 
 
@@ -214,6 +217,8 @@ def _make_scene(args):
         margin = height * (3 if args.rule == "friction" else 1)
         return scenes.cylinder(width, height, margin=margin,
                                domain_width=args.domain_width_cells, lift_speed=args.lift_speed)
+    if args.scene == "cylinder3d":
+        return scenes.cylinder3d()
     return scenes.hourglass()
 
 
@@ -251,7 +256,7 @@ def run_simulate(args) -> dict:
     if args.scene == "tilt":
         return run_tilt(args)
     scene = _make_scene(args)
-    rule = get_rule(args.rule)
+    rule = get_rule("moore3d" if scene.ndim == 3 and args.rule == "moore" else args.rule)
     params = _mu(args) if rule.name == "friction" else None
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
@@ -266,7 +271,7 @@ def run_simulate(args) -> dict:
         "seed": args.seed,
         "shape_cells": list(scene.shape),
         "grains": scene.n_grains,
-        **metrics.crest(region),
+        **(metrics.crest3d(res.occ) if scene.ndim == 3 else metrics.crest(region)),
         "settled": res.all_settled,
         "settled_fraction": float(res.settled.mean()),
         "steps": res.steps,
@@ -281,9 +286,12 @@ def run_simulate(args) -> dict:
         out["relief_cells"] = metrics.summary(metrics.relief_cells(region))
         out["flank_angle_deg"] = metrics.summary(metrics.flank_angle_deg(region))
     if args.plot:
-        from jaxca.plotting import plot_result
+        from jaxca.plotting import plot_heap3d, plot_result
 
-        plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds")
+        if scene.ndim == 3:
+            plot_heap3d(res.occ[0], args.plot, title=f"{scene.name}, {rule.name} rule, member 0")
+        else:
+            plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds")
         out["plot"] = args.plot
     return out
 
@@ -293,10 +301,12 @@ def _text(out: dict) -> str:
         onset = "none below 80 deg" if out["onset_angle_deg"] is None else f"{out['onset_angle_deg']:.2f} deg"
         return (f"tilt test ({out['substrate']}, {out['layers']} layer(s)): onset of sliding {onset},"
                 f" atan(mu = {out['mu']:g}) = {out['atan_mu_deg']:.2f} deg (grid {out['resolution_deg']} deg)")
-    w, h = out["width_mm"], out["height_mm"]
+    w, h = out.get("width_mm") or out["diameter_mm"], out["height_mm"]
+    size = "crest width " if "width_mm" in out else "diameter    "
     lines = [
         f"{out['scene']} / {out['rule']}: {out['seeds']} seeds, {out['grains']} grains, lattice {out['shape_cells']}",
-        f"  crest width  {w['mean']:7.2f} mm  (std {w['std']:.2f}, sem {w['sem']:.2f})",
+        f"  {size} {w['mean']:7.2f} mm  (std {w['std']:.2f}, sem {w['sem']:.2f})"
+        + (f", anisotropy {out['anisotropy']['mean']:.3f}" if "anisotropy" in out else ""),
         f"  crest height {h['mean']:7.2f} mm  (std {h['std']:.2f}, sem {h['sem']:.2f})",
         f"  steps {out['steps']}, settled: {out['settled']} ({100 * out['settled_fraction']:.0f} % of runs),"
         f" mass conserved: {out['mass_conserved']}, wall {out['wall_s']:.2f} s",

@@ -108,3 +108,93 @@ def flank_angle_deg(occ) -> np.ndarray:
     var = np.sum(np.where(m, (d - dm) ** 2, 0), -1)
     b = -cov / np.where(var > 0, var, 1)
     return np.degrees(np.arctan(np.where(var > 0, b, 0.0)))
+
+
+# ------------------------------------------------------------------ 3D heaps
+# A 3D lattice is ``(..., nz, nx, ny)``, axis -3 counting layers up from the
+# floor.  The heap's footprint is its floor layer; its *diameter* along a
+# direction theta is the extent of the footprint's cell centres projected on
+# (cos theta, sin theta), plus one cell (as the 2D width counts the end cells).
+DIRECTIONS = 8
+"""Directions (0, 22.5, ..., 157.5 degrees) over which the 3D diameter is averaged."""
+
+
+def column_heights3d(occ) -> np.ndarray:
+    """Height (cells) of the top grain of every column of a 3D lattice, ``(..., nx, ny)``."""
+    occ = np.asarray(occ, bool)
+    z = np.arange(1, occ.shape[-3] + 1).reshape(-1, 1, 1)
+    return np.max(np.where(occ, z, 0), axis=-3)
+
+
+def diameters_cells(occ, directions: int = DIRECTIONS) -> np.ndarray:
+    """Footprint extent (cells) along ``directions`` evenly spaced directions, ``(..., directions)``."""
+    foot = np.asarray(occ, bool)[..., 0, :, :]
+    nx, ny = foot.shape[-2:]
+    th = np.pi * np.arange(directions) / directions
+    x, y = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    proj = x[..., None] * np.cos(th) + y[..., None] * np.sin(th)  # (nx, ny, D)
+    f = foot[..., None]
+    hi = np.max(np.where(f, proj, -np.inf), axis=(-3, -2))
+    lo = np.min(np.where(f, proj, np.inf), axis=(-3, -2))
+    return np.where(np.isfinite(hi), hi - lo + 1.0, 0.0)
+
+
+def crest3d(occ) -> dict:
+    """Crest of one 3D heap or an ensemble ``(B, nz, nx, ny)``, in mm.
+
+    Returns ``{"diameter_mm", "anisotropy", "height_mm"}``, each a
+    :func:`summary` over members.  ``diameter_mm`` is the mean footprint
+    extent over :data:`DIRECTIONS` directions; ``anisotropy`` is (largest -
+    smallest extent) / mean, 0 for a disc; ``height_mm`` is the tallest column.
+    """
+    occ = np.asarray(occ, bool)
+    if occ.ndim not in (3, 4):
+        raise ValueError(f"crest3d needs a 3D lattice (nz, nx, ny) or an ensemble (B, nz, nx, ny), got {occ.shape}")
+    if occ.ndim == 3:
+        occ = occ[None]
+    d = diameters_cells(occ)
+    mean = d.mean(axis=-1)
+    aniso = (d.max(axis=-1) - d.min(axis=-1)) / np.where(mean > 0, mean, 1.0)
+    return {"diameter_mm": summary(mean * CELL_MM), "anisotropy": summary(aniso),
+            "height_mm": summary(column_heights3d(occ).max(axis=(-2, -1)) * CELL_MM)}
+
+
+def radial_profile_mm(occ, centre=None, bin_cells: float = 1.0):
+    """Mean top-grain height against distance from the heap's axis, in mm.
+
+    Args:
+      occ: bool ``(..., nz, nx, ny)``; leading axes are averaged over.
+      centre: ``(cx, cy)`` in cells (default: the lattice's centre).
+      bin_cells: radial bin width in cells.
+
+    Returns ``(r_mm, h_mm)``: bin centres and the mean column height of the
+    columns whose centre falls in each bin (over all members).
+    """
+    h = column_heights3d(occ).astype(float)
+    nx, ny = h.shape[-2:]
+    cx, cy = ((nx - 1) / 2.0, (ny - 1) / 2.0) if centre is None else centre
+    x, y = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    r = np.hypot(x - cx, y - cy)
+    k = np.floor(r / bin_cells).astype(int)
+    hh = h.reshape(-1, nx, ny).mean(axis=0)
+    sums = np.bincount(k.ravel(), weights=hh.ravel())
+    counts = np.bincount(k.ravel())
+    return (np.arange(len(sums)) + 0.5) * bin_cells * CELL_MM, sums / np.maximum(counts, 1) * CELL_MM
+
+
+def half_profile_mm(occ, centre=None):
+    """2D heap profile folded about its axis: mean column height (mm) against distance from it (mm).
+
+    ``occ`` bool ``(..., nz, nx)``; both flanks and all members are averaged.
+    Distances are those of the column centres from ``centre`` (default the
+    lattice's centre), in 1-cell bins; for comparing a 2D section with
+    :func:`radial_profile_mm` of a 3D heap.
+    """
+    h = column_heights(occ).astype(float)
+    nx = h.shape[-1]
+    c = (nx - 1) / 2.0 if centre is None else centre
+    k = np.floor(np.abs(np.arange(nx) - c)).astype(int)
+    hh = h.reshape(-1, nx).mean(axis=0)
+    sums = np.bincount(k, weights=hh)
+    counts = np.bincount(k)
+    return (np.arange(len(sums)) + 0.5) * CELL_MM, sums / np.maximum(counts, 1) * CELL_MM

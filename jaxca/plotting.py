@@ -57,3 +57,64 @@ def plot_result(result, path, title=None, target=None):
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_heap3d(occ, path, title=None):
+    """Write a PNG of one settled 3D heap (``occ`` bool ``(nz, nx, ny)``) as voxels, axes in mm.
+
+    Voxels are coloured by height; only the heap's bounding box is drawn.
+    """
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3d projection)
+
+    occ = np.asarray(occ, bool)
+    if occ.ndim != 3:
+        raise ValueError(f"plot_heap3d needs one 3D lattice (nz, nx, ny), got shape {occ.shape}")
+    zs, xs, ys = np.nonzero(occ)
+    if zs.size == 0:
+        raise ValueError("plot_heap3d: the lattice holds no grains")
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    sub = np.transpose(occ[:, x0:x1, y0:y1], (1, 2, 0))  # (x, y, z) for matplotlib
+    colours = plt.cm.viridis(np.linspace(0.15, 0.95, occ.shape[0]))[None, None, :, :] * np.ones(sub.shape + (1,))
+    x, y, z = np.indices(np.array(sub.shape) + 1).astype(float) * CELL_MM
+    fig = plt.figure(figsize=(7, 5.5))
+    ax = fig.add_subplot(projection="3d")
+    ax.voxels(x, y, z, sub, facecolors=colours, edgecolor=(0, 0, 0, 0.15), linewidth=0.2)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_box_aspect((sub.shape[0], sub.shape[1], max(sub.shape[2], 1) * 1.5))
+    ax.view_init(elev=28, azim=-55)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_radial_profiles(profiles, path, target=None, title=None):
+    """Write a PNG of heap profiles: height (mm) against distance from the axis (mm).
+
+    Args:
+      profiles: list of ``(label, r_mm, h_mm)``.
+      target: optional ``(diameter_mm, height_mm)``, drawn as the cone of that size.
+    """
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for label, r, h in profiles:
+        ax.step(r, h, where="mid", label=label)
+    if target is not None:
+        d, hgt = target
+        ax.plot([0, d / 2], [hgt, 0], "k--", lw=1.2, label=f"target cone {d:g} x {hgt:g} mm")
+    ax.set_xlabel("distance from the axis (mm)")
+    ax.set_ylabel("height (mm)")
+    reach = [np.max(np.asarray(r)[np.asarray(h) > 0]) for _, r, h in profiles if np.any(np.asarray(h) > 0)]
+    if target is not None:
+        reach.append(target[0] / 2)
+    ax.set_xlim(0, (max(reach) if reach else 1.0) + 2 * CELL_MM)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -209,6 +209,45 @@ def cylinder(
     )
 
 
+PIPE_DIAMETER_MM = 71.5
+PIPE_HEIGHT_MM = 50.0
+
+
+def cylinder3d(diameter: float = PIPE_DIAMETER_MM / 3.5, height: int = 14, margin: Optional[int] = None) -> Scene:
+    """The pipe-lift collapse of Fig. 9 on a cubic lattice: a disc-section column of grains.
+
+    Args:
+      diameter: column diameter in cells of 3.5 mm (default 71.5 mm = 20.43
+        cells, the rice pipe); a cell belongs to the column when its centre
+        lies within ``diameter / 2`` of the axis.
+      height: column height in layers (default 14 = 49 mm, the 50 mm pipe).
+      margin: free floor each side of the column's bounding square, in
+        cells.  The default, ``height``, is the 3D Moore rule's run-out
+        bound (``height - 1`` along x and along y) plus a guard cell.
+
+    Returns:
+      A 3D :class:`Scene` of shape ``(height, n, n)``, axes (z, x, y), the
+      column centred; the pipe is gone at t = 0 (no solid cells).  About
+      4,600 grains at the defaults (the rice pipe's 50 mm is 14.3 layers).
+    """
+    try:
+        diameter = float(diameter)
+    except (TypeError, ValueError):
+        raise ValueError(f"diameter must be a number of cells, got {diameter!r}") from None
+    if not np.isfinite(diameter) or diameter < 1:
+        raise ValueError(f"diameter must be at least 1 cell, got {diameter}")
+    height = _positive_int("height", height)
+    margin = height if margin is None else _positive_int("margin", margin, 0)
+    span = int(np.ceil(diameter))
+    n = span + 2 * margin
+    c = (n - 1) / 2.0
+    x = np.arange(n) - c
+    disc = (x[:, None] ** 2 + x[None, :] ** 2) <= (diameter / 2.0) ** 2
+    init = np.broadcast_to(disc, (height, n, n)).copy()
+    return Scene("cylinder3d", init, np.zeros_like(init),
+                 info={"diameter_cells": diameter, "height": height, "centre": (c, c)})
+
+
 def hourglass(
     neck: int = 3,
     funnel_rows: int = 10,
@@ -295,4 +334,4 @@ def tilt(length: int = 20, layers: int = 1, substrate: str = "floor", room: int 
                  info={"substrate": substrate, "layers": layers, "length": length})
 
 
-SCENES = {"cylinder": cylinder, "hourglass": hourglass, "tilt": tilt}
+SCENES = {"cylinder": cylinder, "hourglass": hourglass, "tilt": tilt, "cylinder3d": cylinder3d}

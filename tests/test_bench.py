@@ -10,7 +10,7 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
     assert main(["bench", "--quick", "--json", "--quiet", "--out", str(tmp_path)]) == 0
     rep = json.loads(capsys.readouterr().out)
     names = {c["name"] for c in rep["cases"]}
-    assert {"moore/packed/1", "moore/packed/64", "moore/dense/64", "friction/dense/64"} <= names
+    assert {"moore/packed/1", "moore/packed/64", "moore/dense/64", "friction/dense/64", "moore3d/dense/8"} <= names
     for c in rep["cases"]:
         for k in ("cells_per_s", "baseline_cells_per_s", "ratio"):
             assert math.isfinite(c[k]) and c[k] > 0, (c["name"], k)
@@ -25,7 +25,7 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
     with open(os.path.join(tmp_path, "bench.json")) as fh:
         assert json.load(fh)["cases"] == rep["cases"]
     md = open(os.path.join(tmp_path, "bench.md")).read()
-    assert "| moore | packed | 64 |" in md and "NumPy batched" in md
+    assert "| moore | packed | 14 x 105 | 64 |" in md and "| moore3d | dense | 14 x 49 x 49 | 8 |" in md
 
 
 def test_bench_help_lists_flags(capsys):

@@ -1,0 +1,115 @@
+"""The 3D Moore rule on a cubic lattice: mass, symmetry, the 2D limit, run-out, and the 3D crest metrics."""
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxca import engine, metrics, scenes
+from jaxca.engine import simulate
+from jaxca.rules import MOORE, MOORE3D
+from jaxca.rules.moore3d import _pick
+
+SMALL = scenes.cylinder3d(diameter=9, height=6)
+
+
+@pytest.fixture(scope="module")
+def ensemble():
+    return simulate(SMALL, MOORE3D, seeds=256, seed=1)
+
+
+def test_scene_is_the_rice_pipe():
+    sc = scenes.cylinder3d()
+    assert sc.ndim == 3 and sc.shape[0] == 14 and sc.shape[1] == sc.shape[2]
+    assert 4500 < sc.n_grains < 4800  # the pipe of 71.5 mm x 50 mm holds about 4,660 cells of 3.5 mm
+    layer = sc.init[0]
+    assert np.array_equal(layer, layer.T) and np.array_equal(layer, layer[::-1])
+    with pytest.raises(ValueError, match="diameter"):
+        scenes.cylinder3d(diameter=0)
+
+
+def test_mass_exact_every_step_and_settles(ensemble):
+    assert ensemble.all_settled and ensemble.mass_conserved and not ensemble.edge_hit.any()
+    step = engine.make_step(SMALL, MOORE3D)
+    state = engine.State(jnp.asarray(SMALL.init), jnp.int32(0))
+    key = engine.ensemble_keys(2, 1)[0]
+    n = SMALL.n_grains
+    for _ in range(30):
+        state = step(state, key, {})
+        assert int(state.occ.sum()) == n
+
+
+def test_quarter_turn_and_mirror_symmetry_of_ensemble_statistics(ensemble):
+    d = metrics.diameters_cells(ensemble.occ)  # (B, 8): 0, 22.5, ..., 157.5 degrees
+    se = d.std(axis=0, ddof=1) / np.sqrt(d.shape[0])
+    for a, b in ((0, 4), (2, 6), (1, 7), (3, 5)):  # 0 vs 90, 45 vs 135, and mirror pairs
+        assert abs(d[:, a].mean() - d[:, b].mean()) < 4 * np.hypot(se[a], se[b]) + 1e-9
+    mean_top = metrics.column_heights3d(ensemble.occ).mean(axis=0)
+    n = ensemble.occ.shape[0]
+    tol = 4 * np.sqrt(np.maximum(metrics.column_heights3d(ensemble.occ).var(axis=0), 0.05) * 2 / n)
+    assert np.all(np.abs(mean_top - np.rot90(mean_top)) < tol)
+    assert np.all(np.abs(mean_top - mean_top[::-1]) < tol)
+
+
+def test_slab_one_cell_deep_is_the_2d_rule():
+    """With y blocked on both sides, the 3D rule is Table 2: same crest distribution as the 2D rule."""
+    flat = scenes.cylinder(11, 8, margin=8)
+    slab = scenes.Scene("slab", flat.init[:, :, None], np.zeros(flat.shape + (1,), bool))
+    r3 = simulate(slab, MOORE3D, seeds=512, seed=3)
+    r2 = simulate(flat, MOORE, seeds=512, seed=3)
+    w3 = metrics.crest_width_cells(r3.occ[..., 0])
+    w2 = metrics.crest_width_cells(r2.occ)
+    assert abs(w3.mean() - w2.mean()) < 4 * np.hypot(w3.std() / np.sqrt(512), w2.std() / np.sqrt(512))
+    p3, p2 = metrics.column_heights(r3.occ[..., 0]).mean(axis=0), metrics.column_heights(r2.occ).mean(axis=0)
+    assert np.max(np.abs(p3 - p2)) < 0.15  # mean column profile, cells
+
+
+def test_runout_bound_along_each_axis(ensemble):
+    h = SMALL.shape[0]
+    cols = np.nonzero(SMALL.init.any(axis=(0, 2)))[0]
+    lo, hi = cols.min() - MOORE3D.runout_bound(h), cols.max() + MOORE3D.runout_bound(h)
+    occ_x = ensemble.occ.any(axis=(1, 3))  # (B, nx)
+    occ_y = ensemble.occ.any(axis=(1, 2))
+    idx = np.arange(SMALL.shape[1])
+    assert not np.any(occ_x & ((idx < lo) | (idx > hi))) and not np.any(occ_y & ((idx < lo) | (idx > hi)))
+
+
+def test_uniform_pick_among_eligible():
+    rng = np.random.default_rng(0)
+    n = 60000
+    u = jnp.asarray(rng.integers(0, 2**16, n), jnp.uint32)
+    on, off = jnp.ones(n, bool), jnp.zeros(n, bool)
+    for eligible in ([on, off, on, on], [on, on, on, on], [off, on, off, off]):
+        picks = np.stack([np.asarray(p) for p in _pick(eligible, u)])
+        assert np.all(picks.sum(axis=0) == 1)  # exactly one of the eligible
+        assert not np.any(picks & ~np.stack([np.asarray(e) for e in eligible]))
+        k = sum(bool(e[0]) for e in eligible)
+        freq = picks.mean(axis=1)[[bool(e[0]) for e in eligible]]
+        assert np.all(np.abs(freq - 1 / k) < 4 * np.sqrt((1 / k) * (1 - 1 / k) / n) + 1e-12)
+
+
+def test_crest3d_on_built_heaps():
+    n = 41
+    x = np.arange(n) - 20
+    r = np.hypot(x[:, None], x[None, :])
+    cone_h = np.clip(np.round(10 - r / 2), 0, None).astype(int)  # a cone: 10 layers, 20 cells in radius
+    occ = np.arange(12)[:, None, None] < cone_h[None]
+    c = metrics.crest3d(occ)
+    assert c["height_mm"]["mean"] == 10 * 3.5
+    assert abs(c["diameter_mm"]["mean"] / 3.5 - 39) < 1.5 and c["anisotropy"]["mean"] < 0.06
+    r_mm, h_mm = metrics.radial_profile_mm(occ)
+    assert np.all(np.diff(h_mm[:18]) <= 0) and h_mm[0] == 10 * 3.5
+    with pytest.raises(ValueError, match="3D"):
+        metrics.crest3d(np.zeros((3, 4), bool))
+
+
+def test_cli_cylinder3d(capsys, tmp_path):
+    import json
+
+    from jaxca.cli import main
+
+    png = tmp_path / "heap.png"
+    assert main(["simulate", "--scene", "cylinder3d", "--seeds", "2", "--json", "--quiet", "--plot", str(png)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rule"] == "moore3d" and out["settled"] and out["mass_conserved"] and png.stat().st_size > 0
+    assert 100 < out["diameter_mm"]["mean"] < 150 and out["height_mm"]["mean"] == 45.5
+    assert main(["simulate", "--scene", "cylinder3d", "--rule", "friction", "--quiet"]) == 2
+    assert "3-D" in capsys.readouterr().err
