@@ -262,7 +262,7 @@ def run_simulate(args) -> dict:
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
                    params=params, progress=not args.quiet, backend=args.backend)
     wall = time.perf_counter() - t0
-    region = metrics.crop(res.occ, scene.region)
+    region = res.occ if scene.ndim == 3 else metrics.crop(res.occ, scene.region)
     out = {
         "scene": scene.name,
         "rule": rule.name,

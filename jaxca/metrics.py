@@ -127,7 +127,15 @@ def column_heights3d(occ) -> np.ndarray:
 
 
 def diameters_cells(occ, directions: int = DIRECTIONS) -> np.ndarray:
-    """Footprint extent (cells) along ``directions`` evenly spaced directions, ``(..., directions)``."""
+    """Footprint extent (cells) along ``directions`` evenly spaced directions, ``(..., directions)``.
+
+    The extent along (cos theta, sin theta) is that of the union of the
+    footprint's square cells: the spread of the cell centres' projections
+    plus one cell's projected width, ``|cos theta| + |sin theta|`` (1 along
+    the axes, as the 2D width counts its end cells; sqrt(2) at 45 degrees).
+    A digitised disc is not exactly round: the 3D rice pipe's own footprint
+    has an anisotropy of 0.015 by this measure.
+    """
     foot = np.asarray(occ, bool)[..., 0, :, :]
     nx, ny = foot.shape[-2:]
     th = np.pi * np.arange(directions) / directions
@@ -136,7 +144,8 @@ def diameters_cells(occ, directions: int = DIRECTIONS) -> np.ndarray:
     f = foot[..., None]
     hi = np.max(np.where(f, proj, -np.inf), axis=(-3, -2))
     lo = np.min(np.where(f, proj, np.inf), axis=(-3, -2))
-    return np.where(np.isfinite(hi), hi - lo + 1.0, 0.0)
+    cell = np.abs(np.cos(th)) + np.abs(np.sin(th))
+    return np.where(np.isfinite(hi), hi - lo + cell, 0.0)
 
 
 def crest3d(occ) -> dict:
@@ -144,8 +153,9 @@ def crest3d(occ) -> dict:
 
     Returns ``{"diameter_mm", "anisotropy", "height_mm"}``, each a
     :func:`summary` over members.  ``diameter_mm`` is the mean footprint
-    extent over :data:`DIRECTIONS` directions; ``anisotropy`` is (largest -
-    smallest extent) / mean, 0 for a disc; ``height_mm`` is the tallest column.
+    extent over :data:`DIRECTIONS` directions (:func:`diameters_cells`);
+    ``anisotropy`` is (largest - smallest extent) / mean, near 0 for a
+    digitised disc and 0.33 for a square; ``height_mm`` is the tallest column.
     """
     occ = np.asarray(occ, bool)
     if occ.ndim not in (3, 4):
@@ -167,34 +177,34 @@ def radial_profile_mm(occ, centre=None, bin_cells: float = 1.0):
       centre: ``(cx, cy)`` in cells (default: the lattice's centre).
       bin_cells: radial bin width in cells.
 
-    Returns ``(r_mm, h_mm)``: bin centres and the mean column height of the
-    columns whose centre falls in each bin (over all members).
+    Returns ``(r_mm, h_mm)``: per radial bin, the mean distance of its
+    columns' centres and their mean height (over all members).
     """
     h = column_heights3d(occ).astype(float)
     nx, ny = h.shape[-2:]
     cx, cy = ((nx - 1) / 2.0, (ny - 1) / 2.0) if centre is None else centre
     x, y = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    r = np.hypot(x - cx, y - cy)
-    k = np.floor(r / bin_cells).astype(int)
-    hh = h.reshape(-1, nx, ny).mean(axis=0)
-    sums = np.bincount(k.ravel(), weights=hh.ravel())
-    counts = np.bincount(k.ravel())
-    return (np.arange(len(sums)) + 0.5) * bin_cells * CELL_MM, sums / np.maximum(counts, 1) * CELL_MM
+    return _binned(np.hypot(x - cx, y - cy).ravel(), h.reshape(-1, nx * ny).mean(axis=0), bin_cells)
 
+
+def _binned(r, h, bin_cells):
+    """Mean ``h`` per radial bin, placed at the bin's mean distance (not its midpoint), in mm."""
+    k = np.floor(r / bin_cells).astype(int)
+    counts = np.bincount(k)
+    keep = counts > 0
+    r_mean = np.bincount(k, weights=r)[keep] / counts[keep]
+    h_mean = np.bincount(k, weights=h)[keep] / counts[keep]
+    return r_mean * CELL_MM, h_mean * CELL_MM
 
 def half_profile_mm(occ, centre=None):
     """2D heap profile folded about its axis: mean column height (mm) against distance from it (mm).
 
     ``occ`` bool ``(..., nz, nx)``; both flanks and all members are averaged.
     Distances are those of the column centres from ``centre`` (default the
-    lattice's centre), in 1-cell bins; for comparing a 2D section with
-    :func:`radial_profile_mm` of a 3D heap.
+    lattice's centre), in 1-cell bins placed at their mean distance, as in
+    :func:`radial_profile_mm`, so a 2D section and a 3D heap compare directly.
     """
     h = column_heights(occ).astype(float)
     nx = h.shape[-1]
     c = (nx - 1) / 2.0 if centre is None else centre
-    k = np.floor(np.abs(np.arange(nx) - c)).astype(int)
-    hh = h.reshape(-1, nx).mean(axis=0)
-    sums = np.bincount(k, weights=hh)
-    counts = np.bincount(k)
-    return (np.arange(len(sums)) + 0.5) * CELL_MM, sums / np.maximum(counts, 1) * CELL_MM
+    return _binned(np.abs(np.arange(nx) - c), h.reshape(-1, nx).mean(axis=0), 1.0)

@@ -82,7 +82,7 @@ def plot_heap3d(occ, path, title=None):
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
-    ax.set_box_aspect((sub.shape[0], sub.shape[1], max(sub.shape[2], 1) * 1.5))
+    ax.set_box_aspect((sub.shape[0], sub.shape[1], max(sub.shape[2], 1)))  # true proportions
     ax.view_init(elev=28, azim=-55)
     if title:
         ax.set_title(title, fontsize=10)

@@ -227,8 +227,8 @@ def cylinder3d(diameter: float = PIPE_DIAMETER_MM / 3.5, height: int = 14, margi
 
     Returns:
       A 3D :class:`Scene` of shape ``(height, n, n)``, axes (z, x, y), the
-      column centred; the pipe is gone at t = 0 (no solid cells).  About
-      4,600 grains at the defaults (the rice pipe's 50 mm is 14.3 layers).
+      column centred; the pipe is gone at t = 0 (no solid cells).  4,662
+      grains at the defaults (the rice pipe's 50 mm is 14.3 layers).
     """
     try:
         diameter = float(diameter)

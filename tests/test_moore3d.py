@@ -62,14 +62,53 @@ def test_slab_one_cell_deep_is_the_2d_rule():
     assert np.max(np.abs(p3 - p2)) < 0.15  # mean column profile, cells
 
 
-def test_runout_bound_along_each_axis(ensemble):
-    h = SMALL.shape[0]
-    cols = np.nonzero(SMALL.init.any(axis=(0, 2)))[0]
+def test_runout_bound_along_each_axis():
+    wide = scenes.cylinder3d(diameter=9, height=6, margin=12)  # room to see any travel past the bound
+    res = simulate(wide, MOORE3D, seeds=128, seed=4)
+    h = wide.shape[0]
+    cols = np.nonzero(wide.init.any(axis=(0, 2)))[0]
     lo, hi = cols.min() - MOORE3D.runout_bound(h), cols.max() + MOORE3D.runout_bound(h)
-    occ_x = ensemble.occ.any(axis=(1, 3))  # (B, nx)
-    occ_y = ensemble.occ.any(axis=(1, 2))
-    idx = np.arange(SMALL.shape[1])
-    assert not np.any(occ_x & ((idx < lo) | (idx > hi))) and not np.any(occ_y & ((idx < lo) | (idx > hi)))
+    idx = np.arange(wide.shape[1])
+    for occ_axis in (res.occ.any(axis=(1, 3)), res.occ.any(axis=(1, 2))):  # (B, nx), (B, ny)
+        assert not np.any(occ_axis & ((idx < lo) | (idx > hi)))
+
+
+def _one_grain_moves(fill, seeds=400):
+    """Where a grain at the centre of a 3 x 3 x 3 box moves, given the cells ``fill`` set as solid."""
+    solid = np.zeros((2, 3, 3), bool)
+    solid[0] = True
+    for c in fill:
+        solid[c] = not solid[c]
+    init = np.zeros_like(solid)
+    init[1, 1, 1] = True
+    res = simulate(scenes.Scene("box", init, solid), MOORE3D, seeds=seeds, seed=6, max_steps=1)
+    return {tuple(np.argwhere(o)[0]) for o in res.occ}
+
+
+def test_priority_edges_before_corners_and_pushed_first():
+    """Hand cases: B blocked; which of the 9 cells below does a lone grain take?"""
+    edges = {(0, 0, 1), (0, 2, 1), (0, 1, 0), (0, 1, 2)}
+    corners = {(0, 0, 0), (0, 0, 2), (0, 2, 0), (0, 2, 2)}
+    # All four edge diagonals open: one of them, never a corner, and each occurs.
+    assert _one_grain_moves(edges) == edges
+    # Only the corners open: one of the corners.
+    assert _one_grain_moves(corners) == corners
+    # Exactly one edge diagonal open (corners open too): that one.
+    assert _one_grain_moves({(0, 2, 1)} | corners) == {(0, 2, 1)}
+    # Pushed: the -y side neighbour occupied, +y side vacant -> the +y edge diagonal only.
+    assert _one_grain_moves(edges | {(1, 1, 0)}) == {(0, 1, 2)}
+    # Pushed from -x and -y at once: +x or +y, both occur.
+    assert _one_grain_moves(edges | {(1, 0, 1), (1, 1, 0)}) == {(0, 2, 1), (0, 1, 2)}
+
+
+def test_pick_is_exactly_uniform_over_all_u():
+    u = jnp.arange(2**16, dtype=jnp.uint32)
+    on, off = jnp.ones(2**16, bool), jnp.zeros(2**16, bool)
+    for eligible in ([on, off, off, off], [off, on, off, on], [on, on, on, off], [on, on, on, on]):
+        counts = np.array([int(p.sum()) for p in _pick(eligible, u)])
+        k = sum(bool(e[0]) for e in eligible)
+        mine = counts[[bool(e[0]) for e in eligible]]
+        assert counts.sum() == 2**16 and mine.max() - mine.min() <= (0 if k in (1, 2, 4) else 1)
 
 
 def test_uniform_pick_among_eligible():
@@ -95,8 +134,19 @@ def test_crest3d_on_built_heaps():
     c = metrics.crest3d(occ)
     assert c["height_mm"]["mean"] == 10 * 3.5
     assert abs(c["diameter_mm"]["mean"] / 3.5 - 39) < 1.5 and c["anisotropy"]["mean"] < 0.06
+    square = np.zeros((2, 30, 30), bool)
+    square[:, 5:25, 5:25] = True
+    d = metrics.diameters_cells(square)
+    np.testing.assert_allclose(d[[0, 4]], 20.0)  # along the axes: 20 cells
+    np.testing.assert_allclose(d[[2, 6]], 20 * np.sqrt(2))  # along the diagonals: the square's diagonal
+    assert 0.3 < metrics.crest3d(square)["anisotropy"]["mean"] < 0.36
     r_mm, h_mm = metrics.radial_profile_mm(occ)
-    assert np.all(np.diff(h_mm[:18]) <= 0) and h_mm[0] == 10 * 3.5
+    assert np.all(np.diff(h_mm[:18]) <= 0) and h_mm[0] == 10 * 3.5 and r_mm[0] == 0.0
+    # The 2D fold of a triangle: the centre column at distance 0, then one cell per bin.
+    tri = np.arange(8)[:, None] < (8 - np.abs(np.arange(15) - 7))[None]
+    r2, h2 = metrics.half_profile_mm(tri)
+    np.testing.assert_allclose(r2, np.arange(8) * 3.5)
+    np.testing.assert_allclose(h2, (8 - np.arange(8)) * 3.5)
     with pytest.raises(ValueError, match="3D"):
         metrics.crest3d(np.zeros((3, 4), bool))
 

@@ -1,6 +1,6 @@
 """The 3D gravity-only baseline (the 3D analogue of Sim I) against 2D and the experiment.
 
-Run from the repository root: ``.venv/bin/python docs/3d/run.py`` (about 1 minute on 2 cores).
+Run from the repository root: ``.venv/bin/python docs/3d/run.py`` (about 75 s on 2 cores).
 Writes ``docs/3d/results.json``, ``heap3d.png`` (one settled heap) and
 ``profiles.png`` (2D and 3D profiles against the 155 x 30 mm target cone).
 """

@@ -25,8 +25,9 @@ reference does the same):
 
 A diagonal move does not require the side cell to be vacant (the table never
 asks for it).  Because every move descends one row and shifts at most one
-column, a grain starting ``h`` rows above the floor ends at most ``h``
-columns from where it started: :meth:`runout_bound`.
+column, a grain starting ``k`` rows above the floor ends at most ``k``
+columns from where it started; for a block ``h`` rows high (top grain
+``h - 1`` up) that is ``h - 1``: :meth:`runout_bound`.
 
 Move indices: 1 = down ``(-1, 0)``, 2 = lower left ``(-1, -1)``,
 3 = lower right ``(-1, +1)``.  At a target cell a grain from above is

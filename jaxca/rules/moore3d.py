@@ -40,13 +40,16 @@ the diagonal direction 35 degrees (one layer per sqrt(2) cells), so a
 heap's footprint is a rounded square rather than a disc.  The crest metrics
 report the diameter as the mean extent over eight directions together with
 its anisotropy, (largest - smallest) / mean.  90-degree rotations and
-mirror images are exact symmetries of the rule's distribution (up to the
-2**-15 tie bias of the acceptance priorities), and the tests check them on
+mirror images are symmetries of the rule's distribution up to two tiny
+biases towards lower move indices (2**-15 in acceptance-priority ties, and
+about 1e-5 in the uniform pick among three), and the tests check them on
 ensemble statistics.
 
 **Run-out bound.**  Every move descends one layer and shifts at most one
-cell along each horizontal axis, so a grain starting ``h`` layers up ends
-within ``h - 1`` cells of its start along x and along y.
+cell along each horizontal axis, so a grain starting ``k`` layers above the
+floor ends within ``k`` cells of its start along x and along y: for a
+column ``h`` layers high (top grain ``h - 1`` up), ``h - 1``
+(:meth:`Moore3DRule.runout_bound`).
 
 Move indices: 1 down; 2-5 edge diagonals ``-x, +x, -y, +y``; 6-9 corners
 ``(-x,-y), (-x,+y), (+x,-y), (+x,+y)``.
