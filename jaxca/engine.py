@@ -234,6 +234,35 @@ def start_carry(m: int):
     return jnp.int32(0), jnp.full((m,), -1, jnp.int32), jnp.zeros((m,), bool)
 
 
+def settle_loop(advance, moved_of, edge_of, schedule_active=None):
+    """The chunk runner's loop, shared by both backends.
+
+    ``loop(state, t, last_move, edge_hit, t_stop)`` applies ``advance(state,
+    t) -> state`` until ``t_stop`` or until no member moved in a step (and
+    ``schedule_active(t)``, if given, is false: the pipe is gone).
+    ``moved_of(new, old)`` and ``edge_of(new)`` give one bool per member, in
+    the shape of ``last_move`` and ``edge_hit``.  Returns the carry and
+    whether the ensemble was still active.
+    """
+
+    def loop(state, t, last_move, edge_hit, t_stop):
+        def cond(c):
+            return (c[1] < t_stop) & c[4]
+
+        def body(c):
+            old, t, last_move, edge_hit, _ = c
+            new = advance(old, t)
+            moved = moved_of(new, old)
+            active = jnp.any(moved)
+            if schedule_active is not None:
+                active = active | schedule_active(t)
+            return new, t + 1, jnp.where(moved, t, last_move), edge_hit | edge_of(new), active
+
+        return jax.lax.while_loop(cond, body, (state, t, last_move, edge_hit, jnp.array(True)))
+
+    return loop
+
+
 @functools.lru_cache(maxsize=64)
 def _runner(scene: Scene, rule: GravityRule):
     """Jitted chunk runner for (scene, rule); everything traced is an argument."""
@@ -244,21 +273,13 @@ def _runner(scene: Scene, rule: GravityRule):
     vstep = jax.vmap(step, in_axes=(State(0, None), 0, 0))
 
     def run(occ, keys, params, t, last_move, edge_hit, t_stop):
-        def cond(c):
-            return (c[1] < t_stop) & c[4]
-
-        def body(c):
-            occ, t, last_move, edge_hit, _ = c
-            new = vstep(State(occ, t), keys, params).occ
-            moved = jnp.any(new != occ, axis=spatial)
-            last_move = jnp.where(moved, t, last_move)
-            edge_hit = edge_hit | jnp.any(new & edge, axis=spatial)
-            active = jnp.any(moved)
-            if done_fn is not None:
-                active = active | ~jnp.all(jax.vmap(done_fn, in_axes=(None, 0))(t, params))
-            return new, t + 1, last_move, edge_hit, active
-
-        return jax.lax.while_loop(cond, body, (occ, t, last_move, edge_hit, jnp.array(True)))
+        schedule = None
+        if done_fn is not None:
+            schedule = lambda t: ~jnp.all(jax.vmap(done_fn, in_axes=(None, 0))(t, params))  # noqa: E731
+        loop = settle_loop(lambda occ, t: vstep(State(occ, t), keys, params).occ,
+                           lambda new, old: jnp.any(new != old, axis=spatial),
+                           lambda new: jnp.any(new & edge, axis=spatial), schedule)
+        return loop(occ, t, last_move, edge_hit, t_stop)
 
     return jax.jit(run)
 
@@ -553,5 +574,5 @@ def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, 
     words = np.asarray(jax.block_until_ready(words))[:g]
     occ = packed.unpack(words, n)
     last_move = np.asarray(last_move)[:g].reshape(-1)[:n]
-    edge_hit = packed.unpack(np.asarray(edge_hit)[:g], n)
+    edge_hit = np.asarray(edge_hit)[:g].reshape(-1)[:n]
     return occ, int(t), last_move, edge_hit

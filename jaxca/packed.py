@@ -135,48 +135,37 @@ def step_coins(gkeys, t, shape):
 
 
 def start_carry(groups: int):
-    """``(t, last_move, edge_hit)`` at the start of a packed run: int32 ``(G, 32)`` and uint32 ``(G,)``."""
-    return jnp.int32(0), jnp.full((groups, WORD), -1, jnp.int32), jnp.zeros((groups,), jnp.uint32)
+    """``(t, last_move, edge_hit)`` at the start of a packed run: int32 and bool ``(G, 32)``, one per member."""
+    return jnp.int32(0), jnp.full((groups, WORD), -1, jnp.int32), jnp.zeros((groups, WORD), bool)
 
 
-def _or_reduce(x, axes):
-    return jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_or, axes)
+def _member_bits(x, axes):
+    """OR of uint32 words over ``axes``, split into one bool per member: ``(G, 32)``."""
+    word = jax.lax.reduce(x, np.uint32(0), jax.lax.bitwise_or, axes)
+    return ((word[:, None] >> jnp.arange(WORD, dtype=jnp.uint32)) & 1) == 1
 
 
 @functools.lru_cache(maxsize=64)
 def packed_runner(scene, rule: GravityRule):
-    """Jitted chunk runner of a packed ensemble (the packed twin of ``engine._runner``).
+    """Jitted chunk runner of a packed ensemble (the loop is :func:`jaxca.engine.settle_loop`).
 
     ``run(words, gkeys, params, t, last_move, edge_hit, t_stop)`` with words
-    uint32 ``(G, *shape)``, ``last_move`` int32 ``(G, 32)``, ``edge_hit``
-    uint32 ``(G,)`` (bit per member) and scalar scene ``params``; runs until
-    ``t_stop`` or until no member moved in a step (and the pipe is gone).
+    uint32 ``(G, *shape)``, ``last_move`` int32 and ``edge_hit`` bool
+    ``(G, 32)`` (one per member) and scalar scene ``params``.
     """
-    from jaxca.engine import make_schedule_done, make_solid_fn
+    from jaxca.engine import make_schedule_done, make_solid_fn, settle_loop
 
     step = jax.vmap(make_packed_step(rule), in_axes=(0, 0, None))
     solid_at = make_solid_fn(scene)
     done_fn = make_schedule_done(scene)
     edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
     spatial = tuple(range(1, scene.ndim + 1))
-    shifts = jnp.arange(WORD, dtype=jnp.uint32)
 
     def run(words, gkeys, params, t, last_move, edge_hit, t_stop):
-        def cond(c):
-            return (c[1] < t_stop) & c[4]
-
-        def body(c):
-            words, t, last_move, edge_hit, _ = c
-            coin = step_coins(gkeys, t, scene.shape)
-            new = step(words, coin, solid_at(t, params))
-            moved = _or_reduce(new ^ words, spatial)  # (G,) one bit per member
-            last_move = jnp.where(((moved[:, None] >> shifts) & 1) == 1, t, last_move)
-            edge_hit = edge_hit | _or_reduce(jnp.where(edge, new, jnp.uint32(0)), spatial)
-            active = jnp.any(moved != 0)
-            if done_fn is not None:
-                active = active | ~done_fn(t, params)
-            return new, t + 1, last_move, edge_hit, active
-
-        return jax.lax.while_loop(cond, body, (words, t, last_move, edge_hit, jnp.array(True)))
+        loop = settle_loop(lambda w, t: step(w, step_coins(gkeys, t, scene.shape), solid_at(t, params)),
+                           lambda new, old: _member_bits(new ^ old, spatial),
+                           lambda new: _member_bits(jnp.where(edge, new, jnp.uint32(0)), spatial),
+                           None if done_fn is None else (lambda t: ~done_fn(t, params)))
+        return loop(words, t, last_move, edge_hit, t_stop)
 
     return jax.jit(run)
