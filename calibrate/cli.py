@@ -22,7 +22,10 @@ def _common_flags(sp, out_help):
 
 
 def build_parser():
-    p = OneLineParser(prog="python -m calibrate", description="Calibrate the friction CA against a measured crest.")
+    p = OneLineParser(prog="python -m calibrate", description="Calibrate the friction CA against a measured crest.",
+                      epilog="Each command has its own --help with every option, its units and its default. Crest"
+                      " sizes are in mm; friction coefficients are dimensionless; temperatures tau are in grain"
+                      " weights.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     f = sub.add_parser("fit", help="fit mu to a crest; the fitted mu is checked on the exact CA",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -30,14 +33,20 @@ def build_parser():
     f.add_argument("--target-height-mm", type=float, default=30.0, help="crest height to match (Table 3)")
     f.add_argument("--width-weight", type=float, default=1.0, help="loss weight of the width error")
     f.add_argument("--height-weight", type=float, default=1.0, help="loss weight of the height error")
-    f.add_argument("--method", choices=("relaxed", "score", "grid", "cma"), default="relaxed",
+    f.add_argument("--dim", type=int, choices=(2, 3), default=2,
+                   help="2: the 21 x 14 section of the pipe (Fig. 9); 3: the whole pipe on a cubic lattice of 3.5 mm"
+                   " cells (4,662 grains, 14 x 55 x 55; width = mean deposit diameter in mm)")
+    f.add_argument("--small", action="store_true",
+                   help="the small test scene (2D: an 11 x 8 cylinder; 3D: a 7-cell disc 5 layers high), for a quick try")
+    f.add_argument("--method", choices=("relaxed", "score", "grid", "cma"), default=None,
                    help="relaxed: Adam with the relaxed model's Jacobian and the exact CA's residual; score: Adam on"
                    " the score-function gradient; grid: gradient-free grid search on the exact CA; cma: CMA-ES on the"
-                   " exact CA (needs the 'cma' package)")
+                   " exact CA (needs the 'cma' package).  Default: relaxed in 2D, grid in 3D (the twins are 2D only)")
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
     f.add_argument("--start-mu-grain", type=float, default=0.9, help="starting mu_grain (Table 4)")
     f.add_argument("--start-mu-floor", type=float, default=0.43, help="starting mu_floor (Table 4)")
-    f.add_argument("--points", type=int, default=7, help="grid: points per coefficient per round")
+    f.add_argument("--points", type=int, default=None, help="grid: points per coefficient per round (default 7;"
+                   " 5 with --dim 3)")
     f.add_argument("--popsize", type=int, default=8, help="cma: candidates per generation")
     f.add_argument("--sigma", type=float, default=1.0, help="cma: initial step size in sigmoid-bounded units")
     f.add_argument("--iters", type=int, default=None, help="Adam steps (relaxed, default 20; score, default 10),"
@@ -51,9 +60,10 @@ def build_parser():
                    help="relaxed: take the loss residual from the exact CA (default) or from the relaxed crest")
     f.add_argument("--steps", type=int, default=150, help="relaxed, score: fixed horizon of every run")
     f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
-    f.add_argument("--seeds", type=int, default=32, help="ensemble size per evaluation during the search (exact"
-                   " checks of relaxed, members of score, grid points, cma candidates)")
-    f.add_argument("--validate-seeds", type=int, default=256, help="ensemble size of the final exact check")
+    f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (exact"
+                   " checks of relaxed, members of score, grid points, cma candidates); default 32, 2 with --dim 3")
+    f.add_argument("--validate-seeds", type=int, default=None, help="ensemble size of the final exact check"
+                   " (default 256; 64 with --dim 3)")
     _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
     gc = sub.add_parser("gradcheck", help="both gradient estimators against exact-CA finite differences",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -165,7 +175,18 @@ def _tau(args, start, end):
     return (t0, t1)
 
 
+DIM_DEFAULTS = {2: {"method": "relaxed", "points": 7, "seeds": 32, "validate_seeds": 256},
+                3: {"method": "grid", "points": 5, "seeds": 2, "validate_seeds": 64}}
+"""Defaults that depend on --dim: a 3D exact run costs about 30 times a 2D one (docs/3d/README.md)."""
+
+
 def run_fit(args) -> dict:
+    for name, value in DIM_DEFAULTS[args.dim].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if args.dim == 3 and args.method in ("relaxed", "score"):
+        raise ValueError(f"--method {args.method} is 2D only (its differentiable twin has no 3D form yet); with --dim 3"
+                         " use --method grid or cma, which fit on the exact 3D CA")
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
     if not 0 <= args.seed < 2**32:
@@ -182,16 +203,18 @@ def run_fit(args) -> dict:
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
-    from calibrate.exact import default_scene
+    from calibrate.exact import default_scene, small_scene
     from calibrate.fit import reachability_warning
 
-    warning = reachability_warning(target, default_scene())
+    scene = (small_scene if args.small else default_scene)(args.dim)
+    warning = reachability_warning(target, scene)
     if args.out:
         os.makedirs(args.out, exist_ok=True)
     if warning and not args.quiet:
         print(f"warning: {warning}", file=sys.stderr)
     ck = os.path.join(args.out, "checkpoint.npz") if args.out else None
-    common = dict(start=start, validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet)
+    common = dict(start=start, validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet,
+                  scene=scene)
     if args.resume and args.method not in ("relaxed", "score"):
         raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
     if args.method == "grid":
@@ -210,6 +233,8 @@ def run_fit(args) -> dict:
                           **common)
     out = res.to_json()
     out["target"] = {"width_mm": target.width_mm, "height_mm": target.height_mm}
+    out["dim"] = args.dim
+    out["scene"] = {"name": scene.name, "shape": list(scene.shape), "grains": int(scene.n_grains)}
     out["warning"] = warning
     if args.out:
         with open(os.path.join(args.out, "fit.json"), "w") as fh:

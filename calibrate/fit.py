@@ -139,7 +139,7 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
     for r in range(rounds):
         axes = [np.linspace(lo[n], hi[n], points) for n in names]
         cands = [dict(base, **dict(zip(names, pt))) for pt in itertools.product(*axes)]
-        ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene)
+        ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, stop_at_edge=True)
         calls += 1
         members += ev["members"]
         l = loss(ev["width_mm"], ev["height_mm"], target)
@@ -291,7 +291,7 @@ def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, star
     for k in range(iters):
         xs = es.ask()
         cands = [dict(base, **_to_mu(np.asarray(x)[: len(names)], names)) for x in xs]
-        ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene)
+        ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, stop_at_edge=True)
         calls += 1
         members += ev["members"]
         ls = np.where(ev["edge_hit"] > 0, np.inf, loss(ev["width_mm"], ev["height_mm"], target))
@@ -445,6 +445,12 @@ def _adam_fit(method, estimate, names, base, *, iters, lr, tau, checkpoint, resu
     return mu, history, trajectory, first, times, edge
 
 
+def _check_2d(method, scene):
+    if scene.ndim != 2:
+        raise ValueError(f"the {method} method is 2D only (its twin, the relaxation or the stochastic rule, has no 3D"
+                         " form yet); fit a 3D scene with --method grid or cma, on the exact 3D CA")
+
+
 def _start(names, start):
     names = tuple(names)
     _check_names(names)
@@ -488,6 +494,7 @@ def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, st
     _check_adam(iters, lr, tau, seeds=seeds, validate_seeds=validate_seeds, steps=steps)
     _resume_iters(iters, checkpoint, resume)
     scene = scene or default_scene()
+    _check_2d("score", scene)
 
     def estimate(mu, tau_k, k):
         return score_gradient(scene, {**mu, "tau": tau_k}, target=target, seeds=seeds, seed=seed + 7919 * k,
@@ -535,6 +542,7 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
         raise ValueError(f"residual must be 'exact' or 'relaxed', got {residual!r}")
     _resume_iters(iters, checkpoint, resume)
     scene = scene or default_scene()
+    _check_2d("relaxed", scene)
 
     def estimate(mu, tau_k, k):
         ext, edge = None, 0.0

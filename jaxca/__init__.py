@@ -3,8 +3,10 @@
 Modules follow the paper ("Analysis of granular flow by cellular automata"):
 
 * :mod:`jaxca.lattice` -- cells of 3.5 mm, units, neighbour reads;
-* :mod:`jaxca.rules` -- Table 1 (von Neumann), Table 2 (Moore), Section 4 (friction);
+* :mod:`jaxca.rules` -- Table 1 (von Neumann), Table 2 (Moore), Section 4 (friction), and
+  both on a cubic lattice (``MOORE3D``, ``FRICTION3D``);
 * :mod:`jaxca.forces` -- the force pass: loads N, pushes H, F = mu N (Section 4);
+* :mod:`jaxca.forces3d` -- the same on a cubic lattice, H a 2-vector;
 * :mod:`jaxca.tilt` -- the tilt test of the friction measurement (Section 3.2);
 * :mod:`jaxca.sweeps` -- crest against a traced parameter;
 * :mod:`jaxca.engine` -- the synchronous propose / accept / commit update,
@@ -20,12 +22,12 @@ Modules follow the paper ("Analysis of granular flow by cellular automata"):
 """
 from jaxca.engine import Result, State, ensemble_keys, make_step, simulate
 from jaxca.lattice import CELL_MM, cells_to_mm, mm_to_cells
-from jaxca.rules import FRICTION, MOORE, NEUMANN, RULES, get_rule
+from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D, NEUMANN, RULES, get_rule
 from jaxca.scenes import Scene, cylinder, hourglass
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CELL_MM", "FRICTION", "MOORE", "NEUMANN", "RULES", "Result", "Scene", "State", "cells_to_mm", "cylinder",
+    "CELL_MM", "FRICTION", "FRICTION3D", "MOORE", "MOORE3D", "NEUMANN", "RULES", "Result", "Scene", "State", "cells_to_mm", "cylinder",
     "ensemble_keys", "get_rule", "hourglass", "make_step", "mm_to_cells", "simulate",
 ]

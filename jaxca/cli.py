@@ -60,17 +60,20 @@ def _pos_int(s):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="python -m jaxca", description="Granular flow cellular automata (exact CA).")
+    p = OneLineParser(prog="python -m jaxca", description="Granular flow cellular automata (exact CA).",
+                      epilog="Each command has its own --help with every option, its units and its default. Lengths"
+                      " given in cells are cells of 3.5 mm (one rice grain); crests are reported in mm.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     s = sub.add_parser("simulate", help="run an ensemble of the exact CA and report the crest",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--scene", choices=sorted(scenes.SCENES), default="cylinder",
                    help="cylinder: pipe-lift collapse (Fig. 9); hourglass: Figs. 2-3;"
                         " tilt: onset angle of sliding on a tilted plane (friction rule);"
-                        " cylinder3d: the 71.5 x 50 mm pipe on a cubic lattice (moore3d rule)")
+                        " cylinder3d: the 71.5 x 50 mm pipe on a cubic lattice (moore3d, or friction3d with"
+                        " --rule friction)")
     s.add_argument("--rule", choices=sorted(RULES), default="moore",
                    help="neumann (Table 1), moore (Table 2; on a 3D scene the cubic-lattice rule moore3d), friction"
-                        " (Section 4: Moore + H > mu N)")
+                        " (Section 4: Moore + H > mu N; on a 3D scene friction3d, H a 2-vector)")
     s.add_argument("--seeds", type=_pos_int, default=256, help="ensemble size")
     s.add_argument("--seed", type=_seed, default=0, help="base seed; member i uses fold_in(key(seed), i)")
     s.add_argument("--width-cells", type=_pos_int, default=None,
@@ -97,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
                         " uint32 word (30x dense at 1024 seeds; its own random stream)")
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
+    s.add_argument("--animate", metavar="PATH", default=None,
+                   help="write an animated GIF of member 0's run, step by step (2D: the section, mm axes; 3D: the"
+                        " column heights in mm seen from above)")
+    s.add_argument("--animate-every", type=_pos_int, default=1, help="keep every N-th step in the animation")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
     w = sub.add_parser("sweep", help="friction rule on the cylinder: crest against mu (one compiled run per sweep)",
@@ -218,7 +225,8 @@ def _make_scene(args):
         return scenes.cylinder(width, height, margin=margin,
                                domain_width=args.domain_width_cells, lift_speed=args.lift_speed)
     if args.scene == "cylinder3d":
-        return scenes.cylinder3d()
+        # The 3D friction rule has no run-out bound: the calibration's floor of 17 cells around the pipe.
+        return scenes.cylinder3d(margin=17 if args.rule == "friction" else None)
     return scenes.hourglass()
 
 
@@ -253,11 +261,13 @@ def _check_plot_path(path):
 def run_simulate(args) -> dict:
     _check_flags(args)
     _check_plot_path(args.plot)
+    _check_plot_path(args.animate)
     if args.scene == "tilt":
         return run_tilt(args)
     scene = _make_scene(args)
-    rule = get_rule("moore3d" if scene.ndim == 3 and args.rule == "moore" else args.rule)
-    params = _mu(args) if rule.name == "friction" else None
+    rule = get_rule({"moore": "moore3d", "friction": "friction3d"}.get(args.rule, args.rule)
+                    if scene.ndim == 3 else args.rule)
+    params = _mu(args) if rule.name in ("friction", "friction3d") else None
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
                    params=params, progress=not args.quiet, backend=args.backend)
@@ -293,6 +303,14 @@ def run_simulate(args) -> dict:
         else:
             plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds")
         out["plot"] = args.plot
+    if args.animate:
+        from jaxca.engine import trajectory
+        from jaxca.plotting import animate
+
+        frames = trajectory(scene, rule, seed=args.seed, params=params, max_steps=args.max_steps,
+                            every=args.animate_every)
+        animate(frames, args.animate, scene=scene, title=f"{scene.name}, {rule.name}")
+        out["animation"] = {"path": args.animate, "frames": len(frames)}
     return out
 
 
@@ -320,6 +338,8 @@ def _text(out: dict) -> str:
                      " widen the domain (--domain-width-cells)")
     if "plot" in out:
         lines.append(f"  plot written to {out['plot']}")
+    if "animation" in out:
+        lines.append(f"  animation written to {out['animation']['path']} ({out['animation']['frames']} frames)")
     return "\n".join(lines)
 
 

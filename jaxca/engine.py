@@ -234,14 +234,16 @@ def start_carry(m: int):
     return jnp.int32(0), jnp.full((m,), -1, jnp.int32), jnp.zeros((m,), bool)
 
 
-def settle_loop(advance, moved_of, edge_of, schedule_active=None):
+def settle_loop(advance, moved_of, edge_of, schedule_active=None, stop_at_edge=False):
     """The chunk runner's loop, shared by both backends.
 
     ``loop(state, t, last_move, edge_hit, t_stop)`` applies ``advance(state,
     t) -> state`` until ``t_stop`` or until no member moved in a step (and
     ``schedule_active(t)``, if given, is false: the pipe is gone).
     ``moved_of(new, old)`` and ``edge_of(new)`` give one bool per member, in
-    the shape of ``last_move`` and ``edge_hit``.  Returns the carry and
+    the shape of ``last_move`` and ``edge_hit``.  With ``stop_at_edge`` a
+    member that has reached the domain's edge no longer keeps the ensemble
+    running (its crest is flagged unreliable anyway).  Returns the carry and
     whether the ensemble was still active.
     """
 
@@ -253,10 +255,11 @@ def settle_loop(advance, moved_of, edge_of, schedule_active=None):
             old, t, last_move, edge_hit, _ = c
             new = advance(old, t)
             moved = moved_of(new, old)
-            active = jnp.any(moved)
+            edge_hit = edge_hit | edge_of(new)
+            active = jnp.any(moved & ~edge_hit) if stop_at_edge else jnp.any(moved)
             if schedule_active is not None:
                 active = active | schedule_active(t)
-            return new, t + 1, jnp.where(moved, t, last_move), edge_hit | edge_of(new), active
+            return new, t + 1, jnp.where(moved, t, last_move), edge_hit, active
 
         return jax.lax.while_loop(cond, body, (state, t, last_move, edge_hit, jnp.array(True)))
 
@@ -264,7 +267,7 @@ def settle_loop(advance, moved_of, edge_of, schedule_active=None):
 
 
 @functools.lru_cache(maxsize=64)
-def _runner(scene: Scene, rule: GravityRule):
+def _runner(scene: Scene, rule: GravityRule, stop_at_edge: bool = False):
     """Jitted chunk runner for (scene, rule); everything traced is an argument."""
     step = make_step(scene, rule)
     done_fn = make_schedule_done(scene)
@@ -278,7 +281,7 @@ def _runner(scene: Scene, rule: GravityRule):
             schedule = lambda t: ~jnp.all(jax.vmap(done_fn, in_axes=(None, 0))(t, params))  # noqa: E731
         loop = settle_loop(lambda occ, t: vstep(State(occ, t), keys, params).occ,
                            lambda new, old: jnp.any(new != old, axis=spatial),
-                           lambda new: jnp.any(new & edge, axis=spatial), schedule)
+                           lambda new: jnp.any(new & edge, axis=spatial), schedule, stop_at_edge)
         return loop(occ, t, last_move, edge_hit, t_stop)
 
     return jax.jit(run)
@@ -451,6 +454,7 @@ def simulate(
     backend: str = "dense",
     devices=None,
     member_offset: int = 0,
+    stop_at_edge: bool = False,
 ) -> Result:
     """Run an ensemble until every member has settled, or ``max_steps``.
 
@@ -479,8 +483,14 @@ def simulate(
         the ensemble seeded ``seed``, exactly as one big run would (a
         multiple of 32 on the packed backend).  This is how a sweep is split
         over hosts (``docs/scaling.md``).
+      stop_at_edge: dense backend; a member whose grains reached the
+        domain's edge (``edge_hit``) no longer keeps the run going, so the
+        run ends when every other member has settled.  For searches that
+        discard such members anyway (the calibration's grid and CMA-ES).
     """
     _check_shape(scene, rule)
+    if stop_at_edge and backend != "dense":
+        raise ValueError("stop_at_edge applies to the dense backend")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "packed":
@@ -526,7 +536,7 @@ def simulate(
         p_ = dict(zip(sorted(p), pp))
         m = occ.shape[0]
         carry = (occ, *start_carry(m))
-        run = _runner(scene, rule)
+        run = _runner(scene, rule, bool(stop_at_edge))
 
         def chunk_run(occ, t, last_move, edge_hit, stop):
             return run(occ, keys_, p_, t, last_move, edge_hit, stop)
@@ -548,6 +558,39 @@ def simulate(
         mass=occ.sum(axis=spatial), params={k: np.asarray(v) for k, v in p.items()},
         wall_s=wall,
     )
+
+
+def trajectory(scene: Scene, rule: GravityRule, *, seed: int = 0, member: int = 0, params: Optional[Mapping] = None,
+               max_steps: int = 2000, every: int = 1) -> list:
+    """The states of one ensemble member, step by step, until it has settled (dense backend).
+
+    Member ``member`` of ``simulate(scene, rule, seed=seed, ...)`` follows
+    exactly this trajectory (same key, same step).  Returns a list of numpy
+    bool arrays ``shape``: the initial grains, then every ``every``-th state,
+    then the final one.  The run stops at the first step that moves no grain
+    once the scene's lift schedule (if any) is over, or at ``max_steps``.
+    """
+    _check_shape(scene, rule)
+    max_steps = _as_int("max_steps", max_steps)
+    every = _as_int("every", every, 1)
+    member = _as_int("member", member)
+    p = {k: v[0] for k, v in resolve_params(scene, rule, params, 1).items()}
+    key = ensemble_keys(seed, 1, start=member)[0]
+    step = jax.jit(make_step(scene, rule))
+    done = make_schedule_done(scene)
+    state = State(jnp.asarray(scene.init), jnp.int32(0))
+    frames = [np.asarray(scene.init)]
+    for t in range(max_steps):
+        new = step(state, key, p)
+        moved = bool(jnp.any(new.occ != state.occ))
+        state = new
+        if moved and (t + 1) % every == 0:
+            frames.append(np.asarray(state.occ))
+        if not moved and (done is None or bool(done(state.t, p))):
+            break
+    if not np.array_equal(frames[-1], np.asarray(state.occ)):
+        frames.append(np.asarray(state.occ))
+    return frames
 
 
 def _simulate_packed(scene, rule, seed, n, occ0, p, max_steps, chunk, progress, devices, first_group=0):

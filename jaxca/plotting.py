@@ -1,9 +1,12 @@
 """Figures of piles (matplotlib, Agg backend; axes in mm)."""
 from __future__ import annotations
 
+import sys
+
 import matplotlib
 
-matplotlib.use("Agg")
+if "ipykernel" not in sys.modules:  # headless by default; a notebook keeps its inline backend
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -89,6 +92,7 @@ def plot_heap3d(occ, path, title=None):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return path
 
 
 def plot_radial_profiles(profiles, path, target=None, title=None):
@@ -118,3 +122,63 @@ def plot_radial_profiles(profiles, path, target=None, title=None):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def animate(frames, path, scene=None, fps: int = 12, title=None, target=None):
+    """Write an animated GIF of a run (matplotlib with the Pillow writer), axes in mm.
+
+    Args:
+      frames: list of bool lattices, 2D ``(nz, nx)`` or 3D ``(nz, nx, ny)``
+        (:func:`jaxca.engine.trajectory`).  A 2D frame is drawn as the
+        section (grains black, the scene's solid cells grey); a 3D frame as
+        the map of its column heights in mm, seen from above.
+      scene: optional, for the solid cells of a 2D scene.
+      target: optional ``(width_mm, height_mm)``, drawn as the target cone's
+        outline (2D) or its footprint circle (3D).
+    """
+    from matplotlib import animation
+
+    if not frames:
+        raise ValueError("animate: no frames")
+    first = np.asarray(frames[0], bool)
+    if first.ndim not in (2, 3):
+        raise ValueError(f"animate needs 2D or 3D lattices, got shape {first.shape}")
+    three_d = first.ndim == 3
+    if three_d:
+        z = np.arange(1, first.shape[0] + 1).reshape(-1, 1, 1) * CELL_MM
+        pictures = [np.max(np.where(np.asarray(f, bool), z, 0.0), axis=0).T for f in frames]
+        nz, nx, ny = first.shape
+        extent, vmax, cmap = (0, nx * CELL_MM, 0, ny * CELL_MM), nz * CELL_MM, "viridis"
+        size = (5.6, 4.8)
+    else:
+        solid = np.zeros_like(first) if scene is None else np.asarray(scene.solid, bool)
+        pictures = [np.where(solid, 0.5, np.asarray(f, float)) for f in frames]
+        extent, vmax, cmap = _extent(first.shape), 1.0, "Greys"
+        size = (min(max(3.2 * first.shape[1] / first.shape[0], 4.0), 10.0), 3.6)
+    fig, ax = plt.subplots(figsize=size, constrained_layout=True)
+    im = ax.imshow(pictures[0], origin="lower", cmap=cmap, vmin=0, vmax=vmax, extent=extent, interpolation="nearest")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)" if three_d else "height (mm)")
+    if three_d:
+        fig.colorbar(im, ax=ax, label="column height (mm)", shrink=0.85)
+    if target is not None:
+        w, h = target
+        cx = extent[1] / 2
+        if three_d:
+            t = np.linspace(0, 2 * np.pi, 200)
+            ax.plot(cx + w / 2 * np.cos(t), extent[3] / 2 + w / 2 * np.sin(t), "r--", lw=1.2,
+                    label=f"target footprint {w:g} mm")
+        else:
+            ax.plot([cx - w / 2, cx, cx + w / 2], [0, h, 0], "r--", lw=1.2, label=f"target {w:g} x {h:g} mm")
+        ax.legend(loc="upper right", fontsize=8)
+    label = ax.set_title("")
+
+    def draw(i):
+        im.set_data(pictures[i])
+        label.set_text(f"{title + ', ' if title else ''}frame {i + 1}/{len(pictures)}")
+        return im, label
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(pictures), blit=False)
+    anim.save(path, writer=animation.PillowWriter(fps=fps))
+    plt.close(fig)
+    return path

@@ -345,6 +345,8 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
 
 def check_relaxable(scene):
     """Raise ``ValueError`` for a scene the relaxation does not cover."""
+    if scene.ndim != 2:
+        raise ValueError(f"scene {scene.name!r} is {scene.ndim}-D; the relaxation covers 2D scenes only")
     if scene.pipe is not None:
         raise ValueError(f"scene {scene.name!r} has a lift schedule; the relaxation covers static scenes only")
     if scene.glued is not None or scene.tilt:

@@ -14,7 +14,8 @@ from jaxca.engine import ensemble_keys, simulate
 from jaxca.lattice import CELL_MM
 
 
-def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000, progress=False) -> dict:
+def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000, progress=False,
+                    stop_at_edge=False) -> dict:
     """Crest statistics of ``k`` parameter sets in one compiled ensemble.
 
     Args:
@@ -22,19 +23,28 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
         ``seeds`` keys (common random numbers).
 
     Returns:
-      numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means),
+      numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means; on
+      a 3D scene the width is the mean deposit diameter of
+      :func:`jaxca.metrics.diameters_cells`),
       ``width_sem``, ``height_sem``, ``edge_hit`` and ``settled`` (fractions);
       ``width_all``, ``height_all`` ``(k, seeds)`` per member; plus
-      ``steps``, ``wall_s``, ``members``.
+      ``steps``, ``wall_s``, ``members``.  ``stop_at_edge``: see
+      :func:`jaxca.engine.simulate` (the crest of a member at the edge is
+      then taken when the run ends, and flagged by ``edge_hit``).
     """
     if k < 1:
         raise ValueError("no parameter sets to evaluate")
     keys = jnp.tile(ensemble_keys(seed, seeds), k)
     per_member = {n: np.repeat(np.broadcast_to(np.asarray(v, np.float32), (k,)), seeds) for n, v in params.items()}
-    res = simulate(scene, rule, keys=keys, params=per_member, max_steps=max_steps, progress=progress)
-    occ = metrics.crop(res.occ, scene.region)
-    w = metrics.crest_width_cells(occ).reshape(k, seeds) * CELL_MM
-    h = metrics.crest_height_cells(occ).reshape(k, seeds) * CELL_MM
+    res = simulate(scene, rule, keys=keys, params=per_member, max_steps=max_steps, progress=progress,
+                   stop_at_edge=stop_at_edge)
+    if scene.ndim == 3:  # the 3D crest: mean diameter over directions, tallest column
+        w = metrics.diameters_cells(res.occ).mean(axis=-1).reshape(k, seeds) * CELL_MM
+        h = metrics.column_heights3d(res.occ).max(axis=(-2, -1)).reshape(k, seeds) * CELL_MM
+    else:
+        occ = metrics.crop(res.occ, scene.region)
+        w = metrics.crest_width_cells(occ).reshape(k, seeds) * CELL_MM
+        h = metrics.crest_height_cells(occ).reshape(k, seeds) * CELL_MM
     sem = (lambda a: a.std(axis=1, ddof=1) / np.sqrt(seeds)) if seeds > 1 else (lambda a: np.zeros(k))
     return {
         "width_mm": w.mean(axis=1), "height_mm": h.mean(axis=1),

@@ -51,6 +51,9 @@ def test_synthetic_recovery_within_one_cell():
     (["--popsize", "0"], "popsize"),
     (["--steps", "0"], "steps"),
     (["--start-mu-floor", "-0.1"], "mu_floor"),
+    (["--dim", "3", "--method", "relaxed"], "2D only"),
+    (["--dim", "3", "--method", "score"], "2D only"),
+    (["--dim", "4"], "--dim"),
 ])
 def test_cli_bad_input(argv, msg, capsys):
     assert main(["fit", "--quiet", *argv]) == 2
@@ -126,3 +129,19 @@ def test_fit_cli_writes_json_and_plot(tmp_path):
     for key in ("mu", "exact", "loss_history", "iterations", "wall_s", "method"):
         assert key in d
     assert set(d["exact"]["width_mm"]) == {"mean", "sem"} and (out / "fit.png").stat().st_size > 10_000
+
+
+def test_fit_cli_dim3_has_the_2d_json_and_validates_on_the_exact_3d_ca(tmp_path):
+    import json
+
+    out2, out3 = tmp_path / "d2", tmp_path / "d3"
+    common = ["fit", "--quiet", "--small", "--method", "grid", "--points", "2", "--iters", "1", "--seeds", "2",
+              "--json"]
+    assert main(common + ["--validate-seeds", "4", "--out", str(out2)]) == 0
+    assert main(common + ["--dim", "3", "--validate-seeds", "4", "--out", str(out3)]) == 0
+    d2, d3 = (json.loads((o / "fit.json").read_text()) for o in (out2, out3))
+    assert set(d2) == set(d3)  # the same JSON in 2D and 3D
+    assert d3["dim"] == 3 and len(d3["scene"]["shape"]) == 3 and d2["dim"] == 2
+    assert d3["exact"]["seeds"] == 4 and d3["exact"]["settled_fraction"] == 1.0
+    assert 0 < d3["exact"]["width_mm"]["mean"] < 21 * 3.5 and d3["exact"]["height_mm"]["mean"] <= 5 * 3.5
+    assert (out3 / "fit.png").stat().st_size > 10_000

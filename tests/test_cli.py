@@ -100,3 +100,32 @@ def test_simulate_packed_backend(capsys):
     assert out["height_mm"]["mean"] == 6 * 3.5
     assert main(["simulate", "--quiet", "--rule", "friction", "--backend", "packed"]) == 2
     assert "gravity rules only" in capsys.readouterr().err
+
+
+def test_animation_written_and_ends_where_member_0_ends(tmp_path, capsys):
+    from PIL import Image
+
+    path = tmp_path / "run.gif"
+    out = run_json(capsys, "--seeds", "2", "--width-cells", "9", "--height-cells", "6", "--animate", str(path))
+    assert out["animation"]["path"] == str(path) and out["animation"]["frames"] >= 3
+    with Image.open(path) as im:
+        assert im.n_frames == out["animation"]["frames"]
+
+
+def test_trajectory_is_member_0_of_the_ensemble():
+    import numpy as np
+
+    from jaxca import FRICTION, scenes, simulate
+    from jaxca.engine import trajectory
+
+    sc = scenes.cylinder(9, 6, margin=10)
+    frames = trajectory(sc, FRICTION, seed=3, member=1, params={"mu_floor": 0.3})
+    res = simulate(sc, FRICTION, seeds=2, seed=3, params={"mu_floor": 0.3})
+    assert np.array_equal(frames[-1], res.occ[1]) and np.array_equal(frames[0], sc.init)
+    assert all(f.sum() == sc.n_grains for f in frames)
+
+
+def test_simulate_friction_on_the_3d_pipe(capsys):
+    out = run_json(capsys, "--scene", "cylinder3d", "--rule", "friction", "--seeds", "1", "--max-steps", "3")
+    assert out["rule"] == "friction3d" and out["shape_cells"] == [14, 55, 55] and out["mass_conserved"]
+    assert out["params"]["mu_grain"] == pytest.approx(0.9)

@@ -17,11 +17,12 @@ Every rule exposes
 """
 from jaxca.rules.base import GravityRule
 from jaxca.rules.friction import FRICTION
+from jaxca.rules.friction3d import FRICTION3D
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
 from jaxca.rules.neumann import NEUMANN
 
-RULES = {r.name: r for r in (NEUMANN, MOORE, FRICTION, MOORE3D)}
+RULES = {r.name: r for r in (NEUMANN, MOORE, FRICTION, MOORE3D, FRICTION3D)}
 
 
 def get_rule(name: str) -> GravityRule:
@@ -32,4 +33,4 @@ def get_rule(name: str) -> GravityRule:
         raise ValueError(f"unknown rule {name!r}; choose from {sorted(RULES)}") from None
 
 
-__all__ = ["FRICTION", "GravityRule", "MOORE", "MOORE3D", "NEUMANN", "RULES", "get_rule"]
+__all__ = ["FRICTION", "FRICTION3D", "GravityRule", "MOORE", "MOORE3D", "NEUMANN", "RULES", "get_rule"]

@@ -1,0 +1,208 @@
+"""The 3D friction rule: the force pass's balances, mass, the Moore limit, symmetry, hand cases, no recompiles."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxca import engine, metrics, scenes
+from jaxca.engine import simulate
+from jaxca.forces3d import force_pass3d
+from jaxca.rules import FRICTION3D, MOORE3D
+from jaxca.rules.friction3d import FIRST_SLIDE
+
+SMALL = scenes.cylinder3d(diameter=7, height=5, margin=7)  # 5 x 21 x 21, 185 grains
+LOW_MU = {"mu_grain": 0.4, "mu_floor": 0.3, "mu_wall": 0.43}  # friction spreads the small heap here
+
+
+@pytest.fixture(scope="module")
+def moore_heap():
+    """A settled 3D Moore heap (at rest everywhere: the force pass's input)."""
+    return np.asarray(simulate(SMALL, MOORE3D, seeds=1, seed=5).occ[0])
+
+
+def _random_pile(rng, shape=(5, 9, 9), p=0.6, solids=True):
+    occ = rng.random(shape) < p
+    solid = np.zeros(shape, bool)
+    if solids:
+        solid[rng.random(shape) < 0.08] = True
+        occ &= ~solid
+    return occ, solid
+
+
+def test_load_balance_on_a_heap(moore_heap):
+    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    # A settled heap: every grain rests or lies, so the floor carries every grain's weight.
+    assert np.asarray(f.at_rest).sum() > 0.5 * moore_heap.sum()
+    total = float(np.sum(f.floor) + f.absorbed + f.wall)
+    assert total == pytest.approx(moore_heap.sum(), rel=1e-5)
+    assert float(f.absorbed) == pytest.approx(0.0, abs=1e-6)  # the domain is wide: nothing falls off its sides
+    assert float(np.max(f.load)) <= SMALL.shape[0] * 5  # loads stay within a column's weight times the spread
+
+
+@pytest.fixture(scope="module")
+def pile_among_solids():
+    """Random grains (45 %) among random solid cells (8 %), 6 x 11 x 11."""
+    return _random_pile(np.random.default_rng(7), shape=(6, 11, 11), p=0.45)
+
+
+def test_load_balance_with_solids_and_walls(pile_among_solids):
+    """A settled pile among solid cells: floor + solids + domain sides + wall friction carry every grain."""
+    occ, solid = pile_among_solids
+    settled = np.asarray(simulate(scenes.Scene("pile3d", occ, solid), MOORE3D, seeds=1, seed=0).occ[0])
+    f = force_pass3d(jnp.asarray(settled), jnp.asarray(solid), 0.5, 0.4, 0.6)
+    total = float(np.sum(f.floor) + f.absorbed + f.wall)
+    assert total == pytest.approx(settled.sum(), rel=1e-5)
+    assert float(f.absorbed) > 0 and float(f.wall) >= 0  # solids carry part of it
+    assert float(np.min(np.asarray(f.load)[settled])) >= 1 - 1e-6
+
+
+def test_pushes_are_symmetric_under_quarter_turn_and_mirror(moore_heap):
+    """Rotating the heap by 90 degrees rotates the push 2-vector; mirroring x flips D_x."""
+    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    rot = np.rot90(moore_heap, axes=(1, 2))  # (x, y) -> new x = y, new y = -x
+    g = force_pass3d(jnp.asarray(rot.copy()), None, 0.9, 0.43)
+    dx, dy = np.asarray(f.push)
+    gx, gy = np.asarray(g.push)
+    np.testing.assert_allclose(gx, np.rot90(-dy, axes=(1, 2)), atol=1e-5)
+    np.testing.assert_allclose(gy, np.rot90(dx, axes=(1, 2)), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(g.load), np.rot90(np.asarray(f.load), axes=(1, 2)), rtol=1e-5)
+    m = force_pass3d(jnp.asarray(moore_heap[:, ::-1].copy()), None, 0.9, 0.43)
+    np.testing.assert_allclose(np.asarray(m.push[0]), -dx[:, ::-1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.push[1]), dy[:, ::-1], atol=1e-5)
+
+
+def test_pushes_point_outward_on_a_heap(moore_heap):
+    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    nz, nx, ny = moore_heap.shape
+    x, y = np.meshgrid(np.arange(nx) - (nx - 1) / 2, np.arange(ny) - (ny - 1) / 2, indexing="ij")
+    dx, dy = np.asarray(f.push)
+    radial = (dx * x + dy * y)[f.at_rest]
+    assert radial.sum() > 0 and (radial < -1e-6).mean() < 0.1
+
+
+def test_huge_mu_is_the_3d_moore_rule_bit_for_bit():
+    huge = {"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6}
+    a = simulate(SMALL, FRICTION3D, seeds=8, seed=2, params=huge)
+    b = simulate(SMALL, MOORE3D, seeds=8, seed=2)
+    assert np.array_equal(a.occ, b.occ) and a.steps == b.steps
+
+
+def test_mass_exact_every_step_with_solids_and_walls(pile_among_solids):
+    """Random piles with solid cells, the wall term on: one grain count from first step to last."""
+    occ, solid = pile_among_solids
+    sc = scenes.Scene("pile3d", occ, solid)
+    step = jax.jit(jax.vmap(engine.make_step(sc, FRICTION3D), in_axes=(0, 0, None)))
+    keys = engine.ensemble_keys(1, 8)
+    state = engine.State(jnp.broadcast_to(jnp.asarray(occ), (8,) + occ.shape), jnp.zeros(8, jnp.int32))
+    mu = {"mu_grain": jnp.float32(0.3), "mu_floor": jnp.float32(0.2), "mu_wall": jnp.float32(0.3)}
+    moved = 0
+    for _ in range(12):
+        new = step(state, keys, mu)
+        assert np.array_equal(np.asarray(new.occ.sum(axis=(1, 2, 3))), np.full(8, occ.sum()))
+        assert not np.any(np.asarray(new.occ) & solid)
+        moved += int(np.sum(np.asarray(new.occ) != np.asarray(state.occ)))
+        state = new
+    assert moved > 50
+
+
+@pytest.fixture(scope="module")
+def low_mu_ensemble():
+    return simulate(SMALL, FRICTION3D, seeds=128, seed=3, params=LOW_MU)
+
+
+def test_friction_spreads_and_lowers_the_heap(low_mu_ensemble):
+    r = low_mu_ensemble
+    assert r.all_settled and r.mass_conserved and not r.edge_hit.any()
+    g = simulate(SMALL, MOORE3D, seeds=128, seed=3)
+    cf, cg = metrics.crest3d(r.occ), metrics.crest3d(g.occ)
+    assert cf["diameter_mm"]["mean"] > cg["diameter_mm"]["mean"] + 3.5  # wider by more than a cell (7.5 mm measured)
+    assert cf["height_mm"]["mean"] < cg["height_mm"]["mean"]
+
+
+def test_quarter_turn_and_mirror_symmetry_of_ensemble_statistics(low_mu_ensemble):
+    occ = low_mu_ensemble.occ
+    d = metrics.diameters_cells(occ)
+    se = d.std(axis=0, ddof=1) / np.sqrt(d.shape[0])
+    for a, b in ((0, 4), (2, 6), (1, 7), (3, 5)):  # 0 vs 90, 45 vs 135, and mirror pairs
+        assert abs(d[:, a].mean() - d[:, b].mean()) < 4 * np.hypot(se[a], se[b]) + 1e-9
+    top = metrics.column_heights3d(occ)
+    mean_top = top.mean(axis=0)
+    var = np.maximum(top.var(axis=0), 0.02)
+    for turned, v in ((np.rot90(mean_top), np.rot90(var)), (mean_top[::-1], var[::-1])):
+        assert np.all(np.abs(mean_top - turned) < 4.5 * np.sqrt((var + v) / occ.shape[0]))  # 441 cells compared
+
+
+def _step_once(occ, solid=None, params=None, seed=0):
+    sc = scenes.Scene("case", occ, np.zeros_like(occ) if solid is None else solid)
+    p = dict(params or {"mu_grain": 0.1, "mu_floor": 0.1, "mu_wall": 0.43})
+    step = jax.jit(engine.make_step(sc, FRICTION3D))
+    new = step(engine.State(jnp.asarray(occ), jnp.int32(0)), engine.ensemble_keys(seed, 1)[0],
+               {k: jnp.float32(v) for k, v in p.items()})
+    return np.asarray(new.occ)
+
+
+def _choices(occ, params):
+    from jaxca.lattice import neighbour
+    from jaxca.rules.base import Context
+
+    def propose(o, p):
+        ctx = Context(o, None, lambda d: neighbour(o, d, True), jnp.zeros(occ.shape, jnp.uint32), p)
+        return FRICTION3D.propose(ctx)[0]
+
+    return np.asarray(jax.jit(propose)(jnp.asarray(occ), {k: jnp.float32(v) for k, v in params.items()}))
+
+
+def test_slides_point_away_from_the_centre_along_one_axis():
+    """A stepped pyramid at tiny mu: every slide it proposes leads outward, along x or along y."""
+    occ = np.zeros((3, 9, 9), bool)
+    occ[0, 2:7, 2:7] = True  # a 5 x 5 base
+    occ[1, 3:6, 3:6] = True  # a 3 x 3 layer on it
+    occ[2, 4, 4] = True  # one grain on top
+    params = {"mu_grain": 0.05, "mu_floor": 0.05, "mu_wall": 0.43}
+    ch = _choices(occ, params)
+    slides = ch >= FIRST_SLIDE
+    assert slides.any()
+    # Every slide points away from the centre along one axis: +x on the +x side, -y on the -y side ...
+    for z, x, y in zip(*np.nonzero(slides)):
+        move = FRICTION3D.moves[ch[z, x, y] - 1]
+        r = np.array([x - 4, y - 4])
+        assert np.dot(r, move[1:]) > 0
+    new = _step_once(occ, params=params)
+    assert new.sum() == occ.sum()
+    assert new[0].sum() >= occ[0].sum()  # the base spreads or stays; nothing climbs
+
+
+def test_line_views_and_the_fair_axis_tie():
+    """Line views invert; a corner grain pushed equally along +x and +y slides along either, by the coin."""
+    from jaxca.rules.friction3d import _lines, _unlines
+    occ = np.zeros((2, 5, 5), bool)
+    a = jnp.asarray(np.arange(2 * 5 * 5).reshape(2, 5, 5))
+    for axis in (1, 2):
+        assert np.array_equal(np.asarray(_unlines(_lines(a, axis), a.shape, axis)), np.asarray(a))
+    # Corner grain of a 2 x 2 block loaded from above: pushed along +x and +y equally; a tie goes by the coin.
+    occ[0, 2:4, 2:4] = True
+    occ[1, 2:4, 2:4] = True
+    sc = scenes.Scene("case", occ, np.zeros_like(occ))
+    step = jax.jit(jax.vmap(engine.make_step(sc, FRICTION3D), in_axes=(None, 0, None)))
+    zero = {k: jnp.float32(0.0) for k in ("mu_grain", "mu_floor", "mu_wall")}
+    new = np.asarray(step(engine.State(jnp.asarray(occ), jnp.int32(0)), engine.ensemble_keys(0, 24), zero).occ)
+    assert np.all(new.sum(axis=(1, 2, 3)) == occ.sum())
+    picks = {tuple(np.argwhere(n[0] & ~occ[0]).ravel().tolist()) for n in new}
+    assert len(picks) > 1  # both axes get chosen over the seeds
+
+
+def test_changing_mu_does_not_recompile():
+    run = engine._runner(SMALL, FRICTION3D)
+    simulate(SMALL, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.5})
+    n = run._cache_size()
+    simulate(SMALL, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.7, "mu_floor": 0.2})
+    assert run._cache_size() == n
+
+
+def test_tilt_and_glued_are_refused_in_3d():
+    solid = np.zeros_like(SMALL.init)
+    solid[0, 0, 0] = True
+    init = SMALL.init & ~solid
+    sc = scenes.Scene("glued3d", init, solid, glued=solid)
+    with pytest.raises(ValueError, match="3D friction"):
+        simulate(sc, FRICTION3D, seeds=1, max_steps=2)
