@@ -536,7 +536,7 @@ def simulate(
         p_ = dict(zip(sorted(p), pp))
         m = occ.shape[0]
         carry = (occ, *start_carry(m))
-        run = _runner(scene, rule, bool(stop_at_edge))
+        run = _runner(scene, rule, True) if stop_at_edge else _runner(scene, rule)  # one cache entry per runner
 
         def chunk_run(occ, t, last_move, edge_hit, stop):
             return run(occ, keys_, p_, t, last_move, edge_hit, stop)

@@ -56,13 +56,13 @@ rules and animates the collapse of the rice pipe (Fig. 9)."""),
 an ensemble (vmapped over seeds) until every member has settled, or a step cap.
 The von Neumann rule has no diagonal moves: grains fall straight down and walk
 sideways along the top, so the chamber fills as a flat layer (Fig. 2), and the
-walking never stops (the run ends at the cap of 500 steps and reports "not
+walking never stops (the run ends at the cap of 200 steps and reports "not
 settled"). The Moore rule adds the diagonal moves and builds a 45-degree heap
 (Fig. 3) that settles."""),
     code('''
 hg = scenes.hourglass()
 seeds = 256 if FULL else 8
-runs = {rule.name: simulate(hg, rule, seeds=seeds, seed=0, max_steps=500) for rule in (NEUMANN, MOORE)}
+runs = {rule.name: simulate(hg, rule, seeds=seeds, seed=0, max_steps=200) for rule in (NEUMANN, MOORE)}
 extent = (0, hg.shape[1] * CELL_MM, 0, hg.shape[0] * CELL_MM)
 fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
 axes[0].imshow(np.where(hg.solid, 0.5, hg.init.astype(float)), origin="lower", cmap="Greys", extent=extent)
@@ -273,7 +273,7 @@ g = grid_fit(target, scene=scene, points=5, rounds=2, seeds=32 if FULL else 8, v
 display(Image(filename=plot_fit(g, target, "fit_grid.png")))
 print("grid:", {k: round(v, 3) for k, v in g.mu.items()}, "exact error (mm):", g.exact["error_mm"])'''),
     code('''
-r = relaxed_fit(target, scene=scene, iters=20 if FULL else 8, check_seeds=32 if FULL else 8,
+r = relaxed_fit(target, scene=scene, iters=20 if FULL else 5, check_seeds=32 if FULL else 8,
                 validate_seeds=256 if FULL else 32, steps=150 if FULL else 60, progress=False)
 display(Image(filename=plot_fit(r, target, "fit_relaxed.png")))
 print("relaxed:", {k: round(v, 3) for k, v in r.mu.items()}, "exact error (mm):", r.exact["error_mm"])'''),

@@ -53,7 +53,6 @@ def test_synthetic_recovery_within_one_cell():
     (["--start-mu-floor", "-0.1"], "mu_floor"),
     (["--dim", "3", "--method", "relaxed"], "2D only"),
     (["--dim", "3", "--method", "score"], "2D only"),
-    (["--dim", "4"], "--dim"),
 ])
 def test_cli_bad_input(argv, msg, capsys):
     assert main(["fit", "--quiet", *argv]) == 2

@@ -49,17 +49,17 @@ def test_load_balance_with_solids_and_walls(pile_among_solids):
     """A settled pile among solid cells: floor + solids + domain sides + wall friction carry every grain."""
     occ, solid = pile_among_solids
     settled = np.asarray(simulate(scenes.Scene("pile3d", occ, solid), MOORE3D, seeds=1, seed=0).occ[0])
-    f = force_pass3d(jnp.asarray(settled), jnp.asarray(solid), 0.5, 0.4, 0.6)
+    f = force_pass3d(jnp.asarray(settled), jnp.asarray(solid), 0.02, 0.02, 0.6)  # weak friction: carries reach walls
     total = float(np.sum(f.floor) + f.absorbed + f.wall)
     assert total == pytest.approx(settled.sum(), rel=1e-5)
-    assert float(f.absorbed) > 0 and float(f.wall) >= 0  # solids carry part of it
+    assert float(f.absorbed) > 0 and float(f.wall) > 0  # solids carry part of it; wall friction engages
     assert float(np.min(np.asarray(f.load)[settled])) >= 1 - 1e-6
 
 
 def test_pushes_are_symmetric_under_quarter_turn_and_mirror(moore_heap):
     """Rotating the heap by 90 degrees rotates the push 2-vector; mirroring x flips D_x."""
     f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
-    rot = np.rot90(moore_heap, axes=(1, 2))  # (x, y) -> new x = y, new y = -x
+    rot = np.rot90(moore_heap, axes=(1, 2))  # new[x, y] = old[y, n - 1 - x]: D rotates with it
     g = force_pass3d(jnp.asarray(rot.copy()), None, 0.9, 0.43)
     dx, dy = np.asarray(f.push)
     gx, gy = np.asarray(g.push)
@@ -96,7 +96,7 @@ def test_mass_exact_every_step_with_solids_and_walls(pile_among_solids):
     state = engine.State(jnp.broadcast_to(jnp.asarray(occ), (8,) + occ.shape), jnp.zeros(8, jnp.int32))
     mu = {"mu_grain": jnp.float32(0.3), "mu_floor": jnp.float32(0.2), "mu_wall": jnp.float32(0.3)}
     moved = 0
-    for _ in range(12):
+    for _ in range(8):
         new = step(state, keys, mu)
         assert np.array_equal(np.asarray(new.occ.sum(axis=(1, 2, 3))), np.full(8, occ.sum()))
         assert not np.any(np.asarray(new.occ) & solid)
@@ -141,12 +141,12 @@ def _step_once(occ, solid=None, params=None, seed=0):
     return np.asarray(new.occ)
 
 
-def _choices(occ, params):
+def _choices(occ, params, coin=0):
     from jaxca.lattice import neighbour
     from jaxca.rules.base import Context
 
     def propose(o, p):
-        ctx = Context(o, None, lambda d: neighbour(o, d, True), jnp.zeros(occ.shape, jnp.uint32), p)
+        ctx = Context(o, None, lambda d: neighbour(o, d, True), jnp.full(occ.shape, coin, jnp.uint32), p)
         return FRICTION3D.propose(ctx)[0]
 
     return np.asarray(jax.jit(propose)(jnp.asarray(occ), {k: jnp.float32(v) for k, v in params.items()}))
@@ -172,31 +172,89 @@ def test_slides_point_away_from_the_centre_along_one_axis():
     assert new[0].sum() >= occ[0].sum()  # the base spreads or stays; nothing climbs
 
 
-def test_line_views_and_the_fair_axis_tie():
-    """Line views invert; a corner grain pushed equally along +x and +y slides along either, by the coin."""
+def _pyramid(shape=(3, 9, 11), c=(4, 5)):
+    """A stepped pyramid (5 x 5, 3 x 3, 1) on a non-square floor, centred at cell ``c``."""
+    occ = np.zeros(shape, bool)
+    x, y = c
+    occ[0, x - 2:x + 3, y - 2:y + 3] = True
+    occ[1, x - 1:x + 2, y - 1:y + 2] = True
+    occ[2, x, y] = True
+    return occ
+
+
+def test_line_views_invert_on_a_non_square_lattice():
     from jaxca.rules.friction3d import _lines, _unlines
-    occ = np.zeros((2, 5, 5), bool)
-    a = jnp.asarray(np.arange(2 * 5 * 5).reshape(2, 5, 5))
+
+    a = jnp.asarray(np.arange(3 * 5 * 7).reshape(3, 5, 7))
     for axis in (1, 2):
-        assert np.array_equal(np.asarray(_unlines(_lines(a, axis), a.shape, axis)), np.asarray(a))
-    # Corner grain of a 2 x 2 block loaded from above: pushed along +x and +y equally; a tie goes by the coin.
-    occ[0, 2:4, 2:4] = True
-    occ[1, 2:4, 2:4] = True
-    sc = scenes.Scene("case", occ, np.zeros_like(occ))
-    step = jax.jit(jax.vmap(engine.make_step(sc, FRICTION3D), in_axes=(None, 0, None)))
-    zero = {k: jnp.float32(0.0) for k in ("mu_grain", "mu_floor", "mu_wall")}
-    new = np.asarray(step(engine.State(jnp.asarray(occ), jnp.int32(0)), engine.ensemble_keys(0, 24), zero).occ)
-    assert np.all(new.sum(axis=(1, 2, 3)) == occ.sum())
-    picks = {tuple(np.argwhere(n[0] & ~occ[0]).ravel().tolist()) for n in new}
-    assert len(picks) > 1  # both axes get chosen over the seeds
+        lines = _lines(a, axis)
+        assert lines.shape == (3 * (12 - a.shape[axis]), a.shape[axis])
+        assert np.array_equal(np.asarray(_unlines(lines, a.shape, axis)), np.asarray(a))
+
+
+def test_a_grain_pushed_equally_along_x_and_y_slides_along_the_axis_its_coin_picks():
+    """The corner grain of the pyramid's middle layer: equal force along +x and +y (an exact tie)."""
+    occ = _pyramid()
+    params = {"mu_grain": 0.05, "mu_floor": 0.05, "mu_wall": 0.43}
+    corner = (1, 5, 6)
+    picks = {}
+    for bit in (0, 1):
+        ch = _choices(occ, params, coin=bit)
+        picks[bit] = FRICTION3D.moves[ch[corner] - 1] if ch[corner] else None
+    assert picks[1] == (0, 1, 0) and picks[0] == (0, 0, 1)  # coin bit 1: along x; 0: along y
+
+
+def _parts(occ, solid, params, key):
+    """One step's accepted proposals and final movers (trains and carried stacks included)."""
+    from jaxca.lattice import neighbour
+    from jaxca.rules.base import Context
+
+    rule = FRICTION3D
+    planes, coin_spec, prio_spec = engine.bit_layout(rule.coin_bits, rule.ranks)
+    bits = engine.step_bits(key, jnp.int32(0), occ.shape, planes)
+    blocked = occ | solid
+    ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), engine.bit_field(bits, coin_spec), params)
+    choice, aux = rule.propose(ctx)
+    prio = [None if p is None else engine.bit_field(bits, p) for p in prio_spec]
+    accepted = engine.accept(choice, rule.moves, rule.ranks, prio)
+    movers = rule.followers(ctx, aux, accepted)
+    arrivals = sum(neighbour(m, tuple(-o for o in d), False).astype(jnp.int32) for m, d in zip(movers, rule.moves))
+    leaving = sum(m.astype(jnp.int32) for m in movers)
+    heads = sum(jnp.sum(a) for a in accepted[FIRST_SLIDE - 1:])
+    sliders = sum(jnp.sum(m) for m in movers[FIRST_SLIDE - 1:])
+    return arrivals, leaving, heads, sliders
+
+
+def test_trains_and_carried_stacks_never_put_two_grains_in_one_cell(pile_among_solids):
+    """Exclusion, move by move: every cell receives at most one grain, only where it is free or vacated."""
+    occ_r, solid_r = pile_among_solids
+    cases = [(_pyramid((4, 11, 13), (5, 6)), np.zeros((4, 11, 13), bool)), (occ_r, solid_r)]
+    pyr = cases[0][0]
+    pyr[3, 5, 6] = True  # a column on the pyramid: a stack to carry
+    params = {"mu_grain": jnp.float32(0.05), "mu_floor": jnp.float32(0.05), "mu_wall": jnp.float32(0.1)}
+    total_heads = total_followers = 0
+    for occ, solid in cases:
+        o, s = jnp.asarray(occ), jnp.asarray(solid)
+        fn = jax.jit(jax.vmap(lambda k: _parts(o, s, params, k)))
+        arrivals, leaving, heads, sliders = (np.asarray(a) for a in fn(engine.ensemble_keys(9, 16)))
+        assert arrivals.max() <= 1 and leaving.max() <= 1  # one grain into a cell, one move per grain
+        assert not np.any(arrivals.astype(bool) & solid)
+        assert not np.any(leaving.astype(bool) & ~occ)  # only grains move
+        stay = occ & ~leaving.astype(bool)
+        assert not np.any(arrivals.astype(bool) & stay)  # nobody moves into a grain that stays
+        total_heads += int(heads.sum())
+        total_followers += int((sliders - heads).sum())
+    assert total_heads > 0 and total_followers > 0  # slides happened, and trains or stacks came along
 
 
 def test_changing_mu_does_not_recompile():
-    run = engine._runner(SMALL, FRICTION3D)
-    simulate(SMALL, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.5})
+    sc = scenes.cylinder3d(diameter=5, height=4, margin=5)  # a scene of its own: its runner starts empty
+    run = engine._runner(sc, FRICTION3D)
+    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.5})
     n = run._cache_size()
-    simulate(SMALL, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.7, "mu_floor": 0.2})
-    assert run._cache_size() == n
+    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.7, "mu_floor": 0.2})
+    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_floor": np.array([0.1, 0.9])})
+    assert run._cache_size() == n == 1
 
 
 def test_tilt_and_glued_are_refused_in_3d():

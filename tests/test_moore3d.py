@@ -161,5 +161,5 @@ def test_cli_cylinder3d(capsys, tmp_path):
     out = json.loads(capsys.readouterr().out)
     assert out["rule"] == "moore3d" and out["settled"] and out["mass_conserved"] and png.stat().st_size > 0
     assert 100 < out["diameter_mm"]["mean"] < 150 and out["height_mm"]["mean"] == 45.5
-    assert main(["simulate", "--scene", "cylinder3d", "--rule", "friction", "--quiet"]) == 2
+    assert main(["simulate", "--scene", "cylinder3d", "--rule", "neumann", "--quiet"]) == 2  # no 3D von Neumann
     assert "3-D" in capsys.readouterr().err
