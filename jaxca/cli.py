@@ -226,7 +226,7 @@ def _make_scene(args):
                                domain_width=args.domain_width_cells, lift_speed=args.lift_speed)
     if args.scene == "cylinder3d":
         # The 3D friction rule has no run-out bound: the calibration's floor of 17 cells around the pipe.
-        return scenes.cylinder3d(margin=17 if args.rule == "friction" else None)
+        return scenes.cylinder3d(margin=17 if args.rule in ("friction", "friction3d") else None)
     return scenes.hourglass()
 
 
@@ -301,7 +301,8 @@ def run_simulate(args) -> dict:
         if scene.ndim == 3:
             plot_heap3d(res.occ[0], args.plot, title=f"{scene.name}, {rule.name} rule, member 0")
         else:
-            plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds")
+            plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds",
+                        target=(155.0, 30.0) if scene.name == "cylinder" else None)
         out["plot"] = args.plot
     if args.animate:
         from jaxca.engine import trajectory
@@ -309,7 +310,8 @@ def run_simulate(args) -> dict:
 
         frames = trajectory(scene, rule, seed=args.seed, params=params, max_steps=args.max_steps,
                             every=args.animate_every)
-        animate(frames, args.animate, scene=scene, title=f"{scene.name}, {rule.name}")
+        target = (155.0, 30.0) if scene.name.startswith("cylinder") else None  # the rice crest (Table 3)
+        animate(frames, args.animate, scene=scene, title=f"{scene.name}, {rule.name}", target=target)
         out["animation"] = {"path": args.animate, "frames": len(frames)}
     return out
 
