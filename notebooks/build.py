@@ -326,7 +326,9 @@ display(Image(filename=os.path.join(src, "error_vs_runtime.png")))'''),
   against the cost of one value-and-gradient.
 * **Score-function gradient**: its error against a finite-difference gradient of the
   exact CA, against wall time.
-* **Calibration curves**: the loss of each fit method against cumulative wall time.
+* **Calibration to 155 x 30 mm**: the exact CA's crest error (mm) at each fit
+  method's iterates against cumulative wall time; the dashed line is one cell.
+  No 2D method gets below about 14 mm.
 
 The numbers behind each panel:"""),
     code('''
