@@ -184,9 +184,6 @@ def run_fit(args) -> dict:
     for name, value in DIM_DEFAULTS[args.dim].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    if args.dim == 3 and args.method in ("relaxed", "score"):
-        raise ValueError(f"--method {args.method} is 2D only (its differentiable twin has no 3D form yet); with --dim 3"
-                         " use --method grid or cma, which fit on the exact 3D CA")
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
     if not 0 <= args.seed < 2**32:

@@ -266,9 +266,17 @@ def settle_loop(advance, moved_of, edge_of, schedule_active=None, stop_at_edge=F
     return loop
 
 
-@functools.lru_cache(maxsize=64)
 def _runner(scene: Scene, rule: GravityRule, stop_at_edge: bool = False):
-    """Jitted chunk runner for (scene, rule); everything traced is an argument."""
+    """Jitted chunk runner for (scene, rule); everything traced is an argument.
+
+    One compiled runner per ``(scene, rule, stop_at_edge)``, however the
+    flag is passed (the cache key is normalised here).
+    """
+    return _cached_runner(scene, rule, bool(stop_at_edge))
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_runner(scene: Scene, rule: GravityRule, stop_at_edge: bool):
     step = make_step(scene, rule)
     done_fn = make_schedule_done(scene)
     edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
@@ -536,7 +544,7 @@ def simulate(
         p_ = dict(zip(sorted(p), pp))
         m = occ.shape[0]
         carry = (occ, *start_carry(m))
-        run = _runner(scene, rule, True) if stop_at_edge else _runner(scene, rule)  # one cache entry per runner
+        run = _runner(scene, rule, stop_at_edge)
 
         def chunk_run(occ, t, last_move, edge_hit, stop):
             return run(occ, keys_, p_, t, last_move, edge_hit, stop)

@@ -188,7 +188,7 @@ def test_line_views_invert_on_a_non_square_lattice():
     a = jnp.asarray(np.arange(3 * 5 * 7).reshape(3, 5, 7))
     for axis in (1, 2):
         lines = _lines(a, axis)
-        assert lines.shape == (3 * (12 - a.shape[axis]), a.shape[axis])
+        assert lines.shape == (a.size // a.shape[axis], a.shape[axis])
         assert np.array_equal(np.asarray(_unlines(lines, a.shape, axis)), np.asarray(a))
 
 
