@@ -14,12 +14,23 @@ They are also independent implementations for the tests:
 * :func:`friction_step` is the friction rule (:mod:`jaxca.rules.friction`,
   :mod:`jaxca.forces`) written again in NumPy, row by row, from the same
   random bit planes as the dense engine, so it must equal
-  ``make_step(scene, FRICTION)`` bit for bit.
+  ``make_step(scene, FRICTION)`` bit for bit;
+* :func:`moore3d_step` and :func:`friction3d_step` are the 3D Moore and
+  friction rules (:mod:`jaxca.rules.moore3d`, :mod:`jaxca.rules.friction3d`,
+  :mod:`jaxca.forces3d`) on bool ``(B, nz, nx, ny)``: the 2D helpers run
+  unchanged on every x-line and y-line of a layer (reshaped into rows; the
+  carries' input D - mu N is rounded once, as XLA's fused multiply-add
+  rounds it, see :func:`_fms`), so
+  from the engine's bit planes they equal ``make_step(scene, MOORE3D)`` and
+  ``make_step(scene, FRICTION3D)`` bit for bit.
 
 Shapes: ``occ`` bool ``(B, nz, nx)``; ``solid`` bool ``(nz, nx)`` shared by
-the ensemble; axis 1 counts rows up from the floor.
+the ensemble; axis 1 counts rows up from the floor (3D: ``(B, nz, nx, ny)``
+and ``(nz, nx, ny)``).
 """
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -400,11 +411,17 @@ def moore3d_step(occ, solid, bits, layout):
     """
     _, coin_spec, prio_spec = layout
     blocked = occ if solid is None else occ | solid
+    choice = _moore3d_choice(occ, blocked, _field(bits, coin_spec))
+    prio = [None if sp is None else _field(bits, sp) for sp in prio_spec]
+    return _commit(occ, _accept(choice, MOVES_3D, RANKS_3D, prio), MOVES_3D)
+
+
+def _moore3d_choice(occ, blocked, u):
+    """The 3D Moore proposals of B lattices: int ``(B, nz, nx, ny)``, 0 stay, else the move index (1-9)."""
 
     def at(d):
         return _shift_nd(blocked, d, True)
 
-    u = _field(bits, coin_spec)
     down = occ & ~at((-1, 0, 0))
     rest = occ & ~down
     vac = [~at(d) for d in EDGES_3D]
@@ -417,8 +434,7 @@ def moore3d_step(occ, solid, bits, layout):
     choice = np.where(down, 1, 0)
     for m, mask in enumerate(picks):
         choice = np.where(mask, m + 2, choice)
-    prio = [None if sp is None else _field(bits, sp) for sp in prio_spec]
-    return _commit(occ, _accept(choice, MOVES_3D, RANKS_3D, prio), MOVES_3D)
+    return choice
 
 
 def moore3d_run(init, solid, steps, rng, layout):
@@ -430,6 +446,289 @@ def moore3d_run(init, solid, steps, rng, layout):
     for t in range(steps):
         bits = rng.integers(0, 2**32, size=(layout[0], *occ.shape), dtype=np.uint32)
         new = moore3d_step(occ, solid, bits, layout)
+        if np.array_equal(new, occ):
+            return new, t + 1
+        occ = new
+    return occ, steps
+
+
+# --------------------------------------------------------------------------- friction on a cubic lattice (3D)
+
+AROUND_3D = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+EDGE_DIRS_3D = ((1, 0), (-1, 0), (0, 1), (0, -1))  # +x, -x, +y, -y: edge diagonals and slide directions
+FRICTION3D_MOVES = MOVES_3D + tuple((0,) + d for d in EDGE_DIRS_3D)  # 1-9 Moore, 10 +x, 11 -x, 12 +y, 13 -y
+FRICTION3D_RANKS = RANKS_3D + (3, 3, 3, 3)
+
+
+def _rows(a, axis):
+    """Layers ``(B, nx, ny)`` -> 2D ``(rows, n)``: every line along ``axis`` (1 = x, 2 = y) as a row."""
+    a = np.moveaxis(a, axis, -1)
+    return a.reshape(-1, a.shape[-1])
+
+
+def _unrows(a, shape, axis):
+    """Inverse of :func:`_rows` for an array of ``shape``."""
+    moved = list(shape)
+    moved.append(moved.pop(axis))
+    return np.moveaxis(a.reshape(moved), -1, axis)
+
+
+def _lines3(a, axis):
+    """``(B, nz, nx, ny)`` -> ``(B, lines, n)``: the lines along ``axis`` (1 = x, 2 = y) of each member as rows."""
+    a = np.moveaxis(a, axis + 1, -1)
+    return a.reshape(a.shape[0], -1, a.shape[-1])
+
+
+def _unlines3(a, shape, axis):
+    """Inverse of :func:`_lines3`."""
+    moved = list(shape)
+    moved.append(moved.pop(axis + 1))
+    return np.moveaxis(a.reshape(moved), -1, axis + 1)
+
+
+def _flip(a):
+    return a[..., ::-1]
+
+
+def _along(fn, a, axis, reverse, member):
+    """``fn(a, member)``, a recursion along the last axis, applied along ``axis`` of layers ``(B, nx, ny)``."""
+    view = lambda x: _flip(np.moveaxis(x, axis, -1)) if reverse else np.moveaxis(x, axis, -1)
+    out = fn(view(a), view(member))
+    return np.moveaxis(_flip(out) if reverse else out, -1, axis)
+
+
+def _fms(d, mu, n):
+    """``d - mu * n`` in float32 with one rounding, as a fused multiply-add computes it.
+
+    XLA's CPU backend contracts the multiply and the subtraction of the 3D
+    force pass's Lindley input ``D - mu N`` into one FMA (its 2D pass it
+    leaves as two roundings), so the carries differ in the last bit
+    otherwise.  ``mu N`` of two float32 is exact in float64, so one float64
+    subtraction and a cast give the fused result (up to a double rounding,
+    which needs the exact result within 2**-53 of a float32 midpoint).
+    XLA also contracts ``P(b) - CARRY_TOL (1 + N)`` of the body test when
+    it compiles :func:`jaxca.rules.friction._sliding_bodies` on its own;
+    :func:`_bodies` keeps two roundings there (the tests pass either way:
+    it can only matter for a body whose excess is within one float32 step
+    of the tolerance).
+    """
+    return (d.astype(np.float64) - mu.astype(np.float64) * n.astype(np.float64)).astype(np.float32)
+
+
+def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
+    """Loads, pushes and carries of B cubic lattices, level floor (see :func:`jaxca.forces3d.force_pass3d`).
+
+    Returns a dict of float32 ``(B, nz, nx, ny)`` arrays ``load``, ``resist``,
+    ``contact_mu``, ``held`` (load held by wall friction), ``push``
+    ``(2, B, nz, nx, ny)`` (D_x, D_y with the step thrust added, as the
+    rule uses it), ``carry`` ``(4, B, nz, nx, ny)``
+    (c_+x, c_-x, c_+y, c_-y) and bool ``at_rest``.  One loop over layers
+    from the top; the carries are the 2D :func:`_lindley` along every x-line
+    and y-line of a layer, the step thrust the 2D :func:`_step_slope`.
+    """
+    f32 = np.float32
+    b, nz, nx, ny = occ.shape
+    has_solid = solid is not None
+    sol = np.broadcast_to(solid if has_solid else np.zeros((nz, nx, ny), bool), occ.shape)
+    blocked = occ | sol
+    mu_grain, mu_floor = f32(mu_grain)[:, None, None], f32(mu_floor)[:, None, None]
+    out = {name: np.zeros(occ.shape, f32) for name in ("load", "resist", "contact_mu", "held")}
+    out["push"] = np.zeros((2, *occ.shape), f32)
+    out["carry"] = np.zeros((4, *occ.shape), f32)
+    out["at_rest"] = np.zeros(occ.shape, bool)
+    v_in = np.zeros((b, nx, ny), f32)
+    h_in = [np.zeros((b, nx, ny), f32), np.zeros((b, nx, ny), f32)]
+    ones = np.ones((b, nx, ny), bool)
+    for z in range(nz - 1, -1, -1):
+        o, s = occ[:, z], sol[:, z]
+        bb, bs, bgr = (ones, ones, ~ones) if z == 0 else (blocked[:, z - 1], sol[:, z - 1], occ[:, z - 1])
+        rest9 = bb.copy()
+        for d in AROUND_3D:
+            rest9 &= _shift_nd(bb, d, True)
+        at_rest = o & rest9
+        lies = o & bb & ~at_rest
+        n = np.where(o, f32(1) + v_in, f32(0))
+        d = [np.where(at_rest, h, f32(0)) for h in h_in]
+        mu = np.where(bs, mu_floor, mu_grain)
+        c = np.where(at_rest, mu * n, f32(0))
+        carries, shear = [], []
+        for a in (0, 1):
+            c_p = _along(_lindley, np.where(at_rest, _fms(d[a], mu, n), f32(0)), a + 1, False, at_rest)
+            c_m = _along(_lindley, np.where(at_rest, _fms(-d[a], mu, n), f32(0)), a + 1, True, at_rest)
+            back = (-1, 0) if a == 0 else (0, -1)
+            fwd = (-back[0], -back[1])
+            shear.append(np.where(at_rest, d[a] + _shift_nd(c_p, back, 0) - _shift_nd(c_m, fwd, 0) - c_p + c_m,
+                                  f32(0)))
+            carries += [c_p, c_m]
+        if has_solid and mu_wall is not None:
+            e = sum(np.where(_shift_nd(s, dd, False), cc, f32(0)) for dd, cc in zip(EDGE_DIRS_3D, carries))
+            held = np.minimum(f32(mu_wall)[:, None, None] * e, n)
+        else:
+            held = np.zeros_like(n)
+        n_down = n - held
+        rest_n = np.where(at_rest, n_down, f32(0))
+        v_side = rest_n / f32(8)
+        v_at = np.where(lies, n_down, rest_n / f32(2))
+        h_at = [sh / f32(2) for sh in shear]
+        for dd in EDGE_DIRS_3D:
+            src = (-dd[0], -dd[1])  # the grain handing this share down sits at c - dd
+            v_at = v_at + _shift_nd(v_side, src, 0)
+            for a in (0, 1):
+                h_at[a] = h_at[a] + _shift_nd(shear[a] / f32(8) + f32(k * dd[a]) * v_side, src, 0)
+        v_in = np.where(bgr, v_at, f32(0))
+        h_in = [np.where(bgr, h, f32(0)) for h in h_at]
+        # Step thrust along every x-line and y-line of the layer (added to the push, as the rule does).
+        for a in (0, 1):
+            ax = a + 1
+            lines = [_rows(x, ax) for x in (o | s, bgr, bb)]
+            thrust = _unrows(_step_slope(*lines), o.shape, ax)
+            out["push"][a, :, z] = d[a] + np.where(at_rest, thrust, f32(0))
+        for j in range(4):
+            out["carry"][j, :, z] = carries[j]
+        for name, val in (("load", n), ("resist", c), ("contact_mu", mu), ("held", held), ("at_rest", at_rest)):
+            out[name][:, z] = val
+    return out
+
+
+def _trains3d(f, blocked, axis):
+    """Trains along axis 1 (x) or 2 (y), in the line view ``(B, lines, n)``: ``(in_p, end_p, in_m, end_m)``.
+
+    The 2D construction on every line: :func:`_bodies` towards +a, and
+    towards -a on flipped lines; squeezed grains cancel both trains.
+    """
+    a = axis - 1
+    L = lambda x: _lines3(x, axis)
+    push, resist, load, rest = L(f["push"][a]), L(f["resist"]), L(f["load"]), L(f["at_rest"])
+    c_p, c_m = L(f["carry"][2 * a]), L(f["carry"][2 * a + 1])
+    off = [0, 0, 0]
+    off[axis] = 1
+    vac_p = L(~_shift_nd(blocked, tuple(off), True))
+    vac_m = L(~_shift_nd(blocked, tuple(-o for o in off), True))
+    push_p = rest & ((c_p > 0) | (push > 0))
+    push_m = rest & ((c_m > 0) | (push < 0))
+    end_p, in_p = _bodies(push - resist, push_p, vac_p, load)
+    end_m, in_m = _bodies(_flip(-push - resist), _flip(push_m), _flip(vac_m), _flip(load))
+    squeezed = in_p & _flip(in_m)
+    in_p = in_p & _no_squeezed(in_p, end_p, squeezed)
+    in_m = in_m & _no_squeezed(in_m, end_m, _flip(squeezed))
+    return in_p, end_p, in_m, end_m
+
+
+def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, counts=None):
+    """One step of the 3D friction rule (:mod:`jaxca.rules.friction3d`) for B members, level floor, no glued cells.
+
+    Args:
+      occ: bool ``(B, nz, nx, ny)``; solid: bool ``(nz, nx, ny)`` or ``None``.
+      bits: uint32 ``(planes, B, nz, nx, ny)`` random planes in the layout of
+        :func:`jaxca.engine.bit_layout` (``layout`` is its result).
+      mu_grain, mu_floor, mu_wall: float ``(B,)`` (``mu_wall`` is used only with solid cells).
+      counts: optional dict; the step adds to it how many grains ``"slid"``
+        (moves 10-13), of which ``"in_trains"`` (trains behind an accepted
+        head, the heads included) and ``"carried"`` (stacks riding on a
+        sliding grain), and ``"cross"``, grains in an x-train and a y-train
+        at once before the axis choice, and ``"wall"``, grains whose load
+        wall friction holds in part (the tests read them).
+    """
+    shape = occ.shape
+    _, coin_spec, prio_spec = layout
+    blocked = occ if solid is None else occ | solid
+    u = _field(bits, coin_spec)
+    gravity = _moore3d_choice(occ, blocked, u)
+    f = force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall)
+    trains = [_trains3d(f, blocked, axis) for axis in (1, 2)]
+    # A grain in an x-train and a y-train slides along the axis with the larger |D_a| + c_+a + c_-a
+    # (a tie goes to x on the low coin bit); the train along the other axis is cancelled.
+    member = [_unlines3(t[0], shape, ax) | _unlines3(_flip(t[2]), shape, ax) for t, ax in zip(trains, (1, 2))]
+    score = [np.abs(f["push"][a]) + f["carry"][2 * a] + f["carry"][2 * a + 1] for a in (0, 1)]
+    prefer_x = (score[0] > score[1]) | ((score[0] == score[1]) & ((u & np.uint32(1)) == 1))
+    both = member[0] & member[1]
+    lose = [both & ~prefer_x, both & prefer_x]
+    choice = gravity
+    kept = []
+    for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip((1, 2), trains)):
+        lost = _lines3(lose[a], axis)
+        in_p = in_p & _no_squeezed(in_p, end_p, lost)
+        in_m = in_m & _no_squeezed(in_m, end_m, _flip(lost))
+        idx = np.arange(in_p.shape[-1])
+        head_p = _unlines3(in_p & (end_p == idx), shape, axis)
+        head_m = _unlines3(_flip(in_m & (end_m == idx)), shape, axis)
+        first = len(MOVES_3D) + 1 + 2 * a
+        choice = np.where(choice > 0, choice, np.where(head_p, first, np.where(head_m, first + 1, 0)))
+        kept.append((in_p, end_p, in_m, end_m))
+    prio = [None if sp is None else _field(bits, sp) for sp in prio_spec]
+    accepted = _accept(choice, FRICTION3D_MOVES, FRICTION3D_RANKS, prio)
+    # Trains follow their accepted head; stacks ride on sliding grains.
+    goes = []
+    for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip((1, 2), kept)):
+        acc_p = _lines3(accepted[len(MOVES_3D) + 2 * a], axis)
+        acc_m = _flip(_lines3(accepted[len(MOVES_3D) + 2 * a + 1], axis))
+        goes.append(_unlines3(in_p & np.take_along_axis(acc_p, end_p, axis=-1), shape, axis))
+        goes.append(_unlines3(_flip(in_m & np.take_along_axis(acc_m, end_m, axis=-1)), shape, axis))
+    slides = _carry_stacks3d(occ, solid, accepted, goes, f["contact_mu"], mu_grain)
+    if counts is not None:
+        slid, in_trains = sum(int(m.sum()) for m in slides), sum(int(g.sum()) for g in goes)
+        for key, val in (("slid", slid), ("in_trains", in_trains), ("carried", slid - in_trains),
+                         ("cross", int(both.sum())), ("wall", int((f["held"] > 0).sum()))):
+            counts[key] = counts.get(key, 0) + val
+    return _commit(occ, accepted[:len(MOVES_3D)] + slides, FRICTION3D_MOVES)
+
+
+def _carry_stacks3d(occ, solid, accepted, goes, contact_mu, mu_grain):
+    """Grains resting on a sliding grain slide with it (see :func:`jaxca.rules.friction3d._carry_stacks3d`).
+
+    Bottom-up over layers; in each layer the 2D :func:`_run_claims` along the
+    lines of each of the four directions (flipped for -x, -y), and a free
+    cell claimed from two or more directions goes to none.  Returns the
+    movers of the slides +x, -x, +y, -y.
+    """
+    b, nz, nx, ny = occ.shape
+    taken = np.zeros(occ.shape, bool)
+    busy = functools.reduce(np.logical_or, goes)
+    for a, d in zip(accepted, FRICTION3D_MOVES):
+        taken |= _shift_nd(a, tuple(-o for o in d), False)
+        busy |= a
+    free = ~occ & ~taken
+    if solid is not None:
+        free &= ~solid
+    mu_grain = np.float32(mu_grain)[:, None, None]
+    layer = (b, nx, ny)
+
+    def view(a, j):  # direction j (+x, -x, +y, -y) as rows moving towards +last axis
+        r = _rows(a, 1 if j < 2 else 2)
+        return _flip(r) if j % 2 else r
+
+    def unview(a, j):
+        return _unrows(_flip(a) if j % 2 else a, layer, 1 if j < 2 else 2)
+
+    belows = [np.zeros(layer, bool)] * 4
+    mus = [np.zeros(layer, np.float32)] * 4
+    out = [np.zeros(occ.shape, bool) for _ in range(4)]
+    for z in range(nz):
+        o, bz, fr, cmu = occ[:, z], busy[:, z], free[:, z], contact_mu[:, z]
+        trains = [g[:, z] for g in goes]
+        cands = [o & bl & ~bz & (mu_grain >= m) for bl, m in zip(belows, mus)]
+        runs = [_run_claims(view(c, j), view(t, j), view(fr, j)) for j, (c, t) in enumerate(zip(cands, trains))]
+        clash = sum(unview(r[1], j).astype(np.int32) for j, r in enumerate(runs)) > 1
+        moving = []
+        for j, ((ok, _, end), c, t) in enumerate(zip(runs, cands, trains)):
+            cl = np.concatenate([view(clash, j), np.zeros((ok.shape[0], 1), bool)], axis=1)
+            moving.append(t | (c & unview(ok & ~np.take_along_axis(cl, end, axis=1), j)))
+        mus = [np.where(t, cmu, m) for t, m in zip(trains, mus)]
+        belows = moving
+        for j in range(4):
+            out[j][:, z] = moving[j]
+    return out
+
+
+def friction3d_run(init, solid, steps, rng, mu_grain, mu_floor, mu_wall, layout):
+    """``steps`` 3D friction steps of ``init`` (bool ``(B, nz, nx, ny)``) with random planes from ``rng``.
+
+    Stops once no member moved in a step.  Returns ``(occ, steps_run)``.
+    """
+    occ = np.array(init, bool)
+    for t in range(steps):
+        bits = rng.integers(0, 2**32, size=(layout[0], *occ.shape), dtype=np.uint32)
+        new = friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout)
         if np.array_equal(new, occ):
             return new, t + 1
         occ = new

@@ -9,8 +9,9 @@ measured in the same run:
   batched NumPy implementations of :mod:`jaxca.baseline` on the same
   ensemble, the same initial grains and the same number of steps.
 * **3D**: the Moore rule on a cubic lattice (:mod:`jaxca.rules.moore3d`)
-  on the 3D rice pipe (14 x 49 x 49 cells) against
-  :func:`jaxca.baseline.moore3d_step`.
+  and the 3D friction rule (:mod:`jaxca.rules.friction3d`, at the measured
+  mu) on the 3D rice pipe (14 x 49 x 49 cells) against
+  :func:`jaxca.baseline.moore3d_step` and :func:`jaxca.baseline.friction3d_step`.
 * **Relaxed model** (:mod:`jaxca.relax_friction`): forward and gradient
   cost per step.
 * **Compute only what is needed**: the wall term's and the force pass's
@@ -41,13 +42,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca import baseline, engine, packed, scenes
-from jaxca.rules import FRICTION, MOORE, MOORE3D
+from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
 from jaxca.rules.friction import MEASURED_MU
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
-            seeds_3d=(1, 64, 256), steps_3d=10, repeat=3, relaxed_steps=150, settle_seeds=1024, main_job=True)
+            seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16), friction3d_steps=8, repeat=3,
+            relaxed_steps=150, settle_seeds=1024, main_job=True)
 QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), seeds_3d=(1, 8), steps_3d=3,
-             repeat=1, relaxed_steps=20, settle_seeds=64, main_job=False)
+             friction3d_seeds=(2,), friction3d_steps=2, repeat=1, relaxed_steps=20, settle_seeds=64, main_job=False)
 
 
 def cylinder_scene():
@@ -108,7 +110,7 @@ def _packed_runner_call(scene, rule, n, steps, seed=0):
 
 
 def rule_cases(cfg, say=print):
-    """Moore (packed and dense) and friction against batched NumPy."""
+    """Moore (packed and dense) and friction, in 2D and 3D, against batched NumPy."""
     scene = cylinder_scene()
     rep = cfg["repeat"]
     cases = []
@@ -123,30 +125,28 @@ def rule_cases(cfg, say=print):
             _check_ran(out, ran, steps)
             cases.append(_case(f"moore/{backend}/{n}", "moore", backend, n, steps, wall, base, scene))
             say(_line(cases[-1]))
-    layout = engine.bit_layout(FRICTION.coin_bits, FRICTION.ranks)
-    for n in cfg["friction_seeds"]:
-        steps = cfg["friction_steps"]
-        rng = np.random.default_rng(0)
-        init = _init(scene, n)
-        mu = {k: np.full(n, v, np.float32) for k, v in MEASURED_MU.items()}
-        (_, ran), base = timed(lambda: baseline.friction_run(init, None, steps, rng, mu["mu_grain"],
-                                                             mu["mu_floor"], mu["mu_wall"], layout), 1,
-                              warmup=False)
-        out, wall = timed(_dense_runner_call(scene, FRICTION, n, steps), rep)
-        _check_ran(out, ran, steps)
-        cases.append(_case(f"friction/dense/{n}", "friction", "dense", n, steps, wall, base, scene))
-        say(_line(cases[-1]))
+    def measured_mu(n):
+        return [np.full(n, MEASURED_MU[k], np.float32) for k in ("mu_grain", "mu_floor", "mu_wall")]
+
+    lay = {r.name: engine.bit_layout(r.coin_bits, r.ranks) for r in (FRICTION, MOORE3D, FRICTION3D)}
     scene3 = scenes.cylinder3d()
-    layout3 = engine.bit_layout(MOORE3D.coin_bits, MOORE3D.ranks)
-    for n in cfg["seeds_3d"]:
-        steps = cfg["steps_3d"]
-        rng = np.random.default_rng(0)
-        init = _init(scene3, n)
-        (_, ran), base = timed(lambda: baseline.moore3d_run(init, None, steps, rng, layout3), 1, warmup=False)
-        out, wall = timed(_dense_runner_call(scene3, MOORE3D, n, steps), rep)
-        _check_ran(out, ran, steps)
-        cases.append(_case(f"moore3d/dense/{n}", "moore3d", "dense", n, steps, wall, base, scene3))
-        say(_line(cases[-1]))
+    for rule, sc, numpy_run, seeds, steps in (
+            (FRICTION, scene, lambda init, steps, rng, n: baseline.friction_run(
+                init, None, steps, rng, *measured_mu(n), lay["friction"]),
+             cfg["friction_seeds"], cfg["friction_steps"]),
+            (MOORE3D, scene3, lambda init, steps, rng, n: baseline.moore3d_run(init, None, steps, rng, lay["moore3d"]),
+             cfg["seeds_3d"], cfg["steps_3d"]),
+            (FRICTION3D, scene3, lambda init, steps, rng, n: baseline.friction3d_run(
+                init, None, steps, rng, *measured_mu(n), lay["friction3d"]),
+             cfg["friction3d_seeds"], cfg["friction3d_steps"])):
+        for n in seeds:
+            rng = np.random.default_rng(0)
+            init = _init(sc, n)
+            (_, ran), base = timed(lambda: numpy_run(init, steps, rng, n), 1, warmup=False)
+            out, wall = timed(_dense_runner_call(sc, rule, n, steps), rep)
+            _check_ran(out, ran, steps)
+            cases.append(_case(f"{rule.name}/dense/{n}", rule.name, "dense", n, steps, wall, base, sc))
+            say(_line(cases[-1]))
     return cases
 
 

@@ -10,7 +10,8 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
     assert main(["bench", "--quick", "--json", "--quiet", "--out", str(tmp_path)]) == 0
     rep = json.loads(capsys.readouterr().out)
     names = {c["name"] for c in rep["cases"]}
-    assert {"moore/packed/1", "moore/packed/64", "moore/dense/64", "friction/dense/64", "moore3d/dense/8"} <= names
+    assert {"moore/packed/1", "moore/packed/64", "moore/dense/64", "friction/dense/64", "moore3d/dense/8",
+            "friction3d/dense/2"} <= names
     for c in rep["cases"]:
         for k in ("cells_per_s", "baseline_cells_per_s", "ratio"):
             assert math.isfinite(c[k]) and c[k] > 0, (c["name"], k)
@@ -26,6 +27,7 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
         assert json.load(fh)["cases"] == rep["cases"]
     md = open(os.path.join(tmp_path, "bench.md")).read()
     assert "| moore | packed | 14 x 105 | 64 |" in md and "| moore3d | dense | 14 x 49 x 49 | 8 |" in md
+    assert "| friction3d | dense | 14 x 49 x 49 | 2 | 2 |" in md
 
 
 def test_bench_help_lists_flags(capsys):
