@@ -41,7 +41,8 @@ def build_parser():
     f.add_argument("--method", choices=("relaxed", "score", "grid", "cma"), default=None,
                    help="relaxed: Adam with the relaxed model's Jacobian and the exact CA's residual; score: Adam on"
                    " the score-function gradient; grid: gradient-free grid search on the exact CA; cma: CMA-ES on the"
-                   " exact CA (needs the 'cma' package).  Default: relaxed in 2D, grid in 3D (the twins are 2D only)")
+                   " exact CA (needs the 'cma' package).  Default: relaxed in 2D, grid in 3D (the relaxation is 2D"
+                   " only; score works in 3D too)")
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
     f.add_argument("--start-mu-grain", type=float, default=0.9, help="starting mu_grain (Table 4)")
     f.add_argument("--start-mu-floor", type=float, default=0.43, help="starting mu_floor (Table 4)")
@@ -61,7 +62,8 @@ def build_parser():
     f.add_argument("--steps", type=int, default=150, help="relaxed, score: fixed horizon of every run")
     f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
     f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (exact"
-                   " checks of relaxed, members of score, grid points, cma candidates); default 32, 2 with --dim 3")
+                   " checks of relaxed, members of score, grid points, cma candidates); default 32; with --dim 3, 2 (grid, cma)"
+                   " or 8 (score)")
     f.add_argument("--validate-seeds", type=int, default=None, help="ensemble size of the final exact check"
                    " (default 256; 64 with --dim 3)")
     _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
@@ -178,9 +180,13 @@ def _tau(args, start, end):
 DIM_DEFAULTS = {2: {"method": "relaxed", "points": 7, "seeds": 32, "validate_seeds": 256},
                 3: {"method": "grid", "points": 5, "seeds": 2, "validate_seeds": 64}}
 """Defaults that depend on --dim: a 3D exact run costs about 30 times a 2D one (docs/3d/README.md)."""
+SCORE_SEEDS_3D = 8
+"""--seeds of a 3D score fit: its leave-one-out baseline needs a few members (about 70 s an iteration)."""
 
 
 def run_fit(args) -> dict:
+    if args.dim == 3 and args.method == "score" and args.seeds is None:
+        args.seeds = SCORE_SEEDS_3D
     for name, value in DIM_DEFAULTS[args.dim].items():
         if getattr(args, name) is None:
             setattr(args, name, value)

@@ -445,10 +445,15 @@ def _adam_fit(method, estimate, names, base, *, iters, lr, tau, checkpoint, resu
     return mu, history, trajectory, first, times, edge
 
 
-def _check_2d(method, scene):
+def _check_relaxed_2d(scene):
     if scene.ndim != 2:
-        raise ValueError(f"the {method} method is 2D only (its twin, the relaxation or the stochastic rule, has no 3D"
-                         " form yet); fit a 3D scene with --method grid or cma, on the exact 3D CA")
+        raise ValueError("the relaxed method is 2D only (the mean-field relaxation has no 3D form yet); fit a 3D"
+                         " scene with --method score (the stochastic 3D rule's gradient), grid or cma")
+
+
+def _scene_id(scene):
+    """What a checkpoint records of its scene, so a fit never resumes on another one (e.g. 2D against 3D)."""
+    return [scene.name, list(scene.shape), int(scene.n_grains)]
 
 
 def _start(names, start):
@@ -494,14 +499,13 @@ def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, st
     _check_adam(iters, lr, tau, seeds=seeds, validate_seeds=validate_seeds, steps=steps)
     _resume_iters(iters, checkpoint, resume)
     scene = scene or default_scene()
-    _check_2d("score", scene)
 
     def estimate(mu, tau_k, k):
         return score_gradient(scene, {**mu, "tau": tau_k}, target=target, seeds=seeds, seed=seed + 7919 * k,
                               steps=steps)
 
     settings = {"target": [target.width_mm, target.height_mm, target.width_weight, target.height_weight],
-                "seeds": seeds, "steps": steps, "seed": seed}
+                "seeds": seeds, "steps": steps, "seed": seed, "scene": _scene_id(scene)}
     mu, history, trajectory, first, times, _ = _adam_fit(
         "score", estimate, names, base, iters=iters, lr=lr, tau=tau, checkpoint=checkpoint, resume=resume,
         progress=progress, label="stochastic", settings=settings)
@@ -542,7 +546,7 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
         raise ValueError(f"residual must be 'exact' or 'relaxed', got {residual!r}")
     _resume_iters(iters, checkpoint, resume)
     scene = scene or default_scene()
-    _check_2d("relaxed", scene)
+    _check_relaxed_2d(scene)
 
     def estimate(mu, tau_k, k):
         ext, edge = None, 0.0
@@ -555,7 +559,8 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
         return r
 
     settings = {"target": [target.width_mm, target.height_mm, target.width_weight, target.height_weight],
-                "residual": residual, "check_seeds": check_seeds, "steps": steps, "seed": seed}
+                "residual": residual, "check_seeds": check_seeds, "steps": steps, "seed": seed,
+                "scene": _scene_id(scene)}
     mu, history, trajectory, first, times, edge = _adam_fit(
         "relaxed", estimate, names, base, iters=iters, tau=tau, lr=lr, checkpoint=checkpoint, resume=resume,
         progress=progress, label="exact" if residual == "exact" else "relaxed", settings=settings)

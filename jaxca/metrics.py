@@ -136,16 +136,20 @@ def diameters_cells(occ, directions: int = DIRECTIONS) -> np.ndarray:
     A digitised disc is not exactly round: the 3D rice pipe's own footprint
     has an anisotropy of 0.015 by this measure.
     """
-    foot = np.asarray(occ, bool)[..., 0, :, :]
+    return footprint_extent(np.asarray(occ, bool)[..., 0, :, :], directions)
+
+
+def footprint_extent(foot, directions: int = DIRECTIONS, xp=np):
+    """:func:`diameters_cells` of a footprint ``(..., nx, ny)``; ``xp=jax.numpy`` traces it (no gradient)."""
     nx, ny = foot.shape[-2:]
     th = np.pi * np.arange(directions) / directions
     x, y = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     proj = x[..., None] * np.cos(th) + y[..., None] * np.sin(th)  # (nx, ny, D)
     f = foot[..., None]
-    hi = np.max(np.where(f, proj, -np.inf), axis=(-3, -2))
-    lo = np.min(np.where(f, proj, np.inf), axis=(-3, -2))
+    hi = xp.max(xp.where(f, proj, -np.inf), axis=(-3, -2))
+    lo = xp.min(xp.where(f, proj, np.inf), axis=(-3, -2))
     cell = np.abs(np.cos(th)) + np.abs(np.sin(th))
-    return np.where(np.isfinite(hi), hi - lo + cell, 0.0)
+    return xp.where(xp.isfinite(hi), hi - lo + cell, 0.0)
 
 
 def crest3d(occ) -> dict:

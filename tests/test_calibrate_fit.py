@@ -52,7 +52,6 @@ def test_synthetic_recovery_within_one_cell():
     (["--steps", "0"], "steps"),
     (["--start-mu-floor", "-0.1"], "mu_floor"),
     (["--dim", "3", "--method", "relaxed"], "2D only"),
-    (["--dim", "3", "--method", "score"], "2D only"),
 ])
 def test_cli_bad_input(argv, msg, capsys):
     assert main(["fit", "--quiet", *argv]) == 2
@@ -76,6 +75,8 @@ def test_score_fit_moves_towards_the_target_and_resumes(tmp_path):
     assert a.mu["mu_floor"] < 0.43  # moved the right way from the measured value
     b = score_fit(target, iters=3, resume=True, **kw)
     assert len(b.loss_history) == 3 and b.loss_history[:2] == a.loss_history
+    with pytest.raises(ValueError, match="differs in scene"):  # never resumed on another scene (here 3D)
+        score_fit(target, iters=3, resume=True, **dict(kw, scene=small_scene(3)))
     assert np.isfinite(b.exact["width_mm"]["mean"]) and b.exact["seeds"] == 16
 
 
@@ -144,3 +145,17 @@ def test_fit_cli_dim3_has_the_2d_json_and_validates_on_the_exact_3d_ca(tmp_path)
     assert d3["exact"]["seeds"] == 4 and d3["exact"]["settled_fraction"] == 1.0
     assert 0 < d3["exact"]["width_mm"]["mean"] < 21 * 3.5 and d3["exact"]["height_mm"]["mean"] <= 5 * 3.5
     assert (out3 / "fit.png").stat().st_size > 10_000
+
+
+def test_fit_cli_dim3_score_fits_with_the_stochastic_3d_rule(tmp_path):
+    """Two Adam steps of the 3D score fit: the small 3D pile (46 mm) is narrower than 60 mm, so mu_grain falls."""
+    import json
+
+    out = tmp_path / "s3"
+    assert main(["fit", "--quiet", "--small", "--dim", "3", "--method", "score", "--fit", "mu_grain", "--iters", "2",
+                 "--seeds", "8", "--steps", "40", "--lr", "0.5", "--target-width-mm", "60", "--height-weight", "0",
+                 "--validate-seeds", "4", "--out", str(out), "--json"]) == 0
+    d = json.loads((out / "fit.json").read_text())
+    assert d["method"] == "score" and d["dim"] == 3 and len(d["loss_history"]) == 2
+    assert d["mu"]["mu_grain"] < 0.9 and d["mu"]["mu_floor"] == 0.43
+    assert d["exact"]["seeds"] == 4 and np.isfinite(d["exact"]["width_mm"]["mean"])

@@ -35,6 +35,10 @@ With mu -> infinity no train forms and the rule is the 3D Moore rule bit
 for bit: its random fields come first in the same layout.  Traced
 parameters: ``mu_grain``, ``mu_floor``, ``mu_wall`` (only where the scene
 has solid cells).
+
+:data:`STOCHASTIC_FRICTION3D` is the 3D score-function twin: the same rule
+with every chain's slide decision drawn with probability sigmoid(E / tau)
+(:class:`StochasticFriction3DRule`, used by :mod:`calibrate.score`).
 """
 from __future__ import annotations
 
@@ -46,7 +50,8 @@ import jax.numpy as jnp
 
 from jaxca.forces3d import EDGE_DIRS, force_pass3d
 from jaxca.lattice import neighbour
-from jaxca.rules.friction import FrictionRule, _no_squeezed, _sliding_bodies
+from jaxca.rules.friction import (FrictionRule, StochasticFrictionRule, _no_squeezed, _random_bodies,
+                                  _sliding_bodies)
 from jaxca.rules.moore3d import MOVES_3D, RANKS_3D, moore3d_choice
 
 SLIDES_3D = tuple((0,) + d for d in EDGE_DIRS)
@@ -83,8 +88,16 @@ class Friction3DRule(FrictionRule):
             f = f._replace(push=f.push + f.step_thrust)
         return f
 
+    def _bodies(self, ctx, excess, pushed, vacant_next, load, axis, flipped):
+        """Sliding bodies along one line view (+a, or -a on flipped lines): ``(end, member, logp)``.
+
+        The exact Eq. 1 body; no random decision, so ``logp`` is 0.
+        """
+        end, member = _sliding_bodies(excess, pushed, vacant_next, load)
+        return end, member, jnp.zeros((), load.dtype)
+
     def _trains(self, ctx, f, axis):
-        """Trains along one axis, in the line view: ``(in_p, end_p, in_m, end_m)`` (-a ones flipped)."""
+        """Trains along one axis, in the line view: ``((in_p, end_p, in_m, end_m), logp)`` (-a ones flipped)."""
         a = axis - 1
         L = lambda x: _lines(x, axis)
         push, resist, load, rest = L(f.push[a]), L(f.resist), L(f.load), L(f.at_rest)
@@ -95,19 +108,19 @@ class Friction3DRule(FrictionRule):
         vac_m = L(~ctx.blocked_at(tuple(-o for o in off)))
         push_p = rest & ((c_p > 0) | (push > 0))
         push_m = rest & ((c_m > 0) | (push < 0))
-        end_p, in_p = _sliding_bodies(push - resist, push_p, vac_p, load)
-        end_m, in_m = _sliding_bodies(flip(-push - resist), flip(push_m), flip(vac_m), flip(load))
+        end_p, in_p, lp_p = self._bodies(ctx, push - resist, push_p, vac_p, load, axis, False)
+        end_m, in_m, lp_m = self._bodies(ctx, flip(-push - resist), flip(push_m), flip(vac_m), flip(load), axis, True)
         squeezed = in_p & flip(in_m)
         in_p = in_p & _no_squeezed(in_p, end_p, squeezed)
         in_m = in_m & _no_squeezed(in_m, end_m, flip(squeezed))
-        return in_p, end_p, in_m, end_m
+        return (in_p, end_p, in_m, end_m), lp_p + lp_m
 
     def propose(self, ctx):
         occ = ctx.occ
         shape = occ.shape
         gravity = moore3d_choice(occ, ctx.blocked_at, ctx.coin)
         f = self.forces(ctx)
-        trains = [self._trains(ctx, f, axis) for axis in (1, 2)]
+        trains, logps = zip(*[self._trains(ctx, f, axis) for axis in (1, 2)])
         member = [_unlines(t[0], shape, ax) | _unlines(flip(t[2]), shape, ax) for t, ax in zip(trains, (1, 2))]
         score = [jnp.abs(f.push[a]) + f.carry[2 * a] + f.carry[2 * a + 1] for a in (0, 1)]
         prefer_x = (score[0] > score[1]) | ((score[0] == score[1]) & ((ctx.coin & 1) == 1))
@@ -125,10 +138,10 @@ class Friction3DRule(FrictionRule):
             choice = jnp.where(choice > 0, choice, jnp.where(head_p, FIRST_SLIDE + 2 * a,
                                                              jnp.where(head_m, FIRST_SLIDE + 2 * a + 1, 0)))
             aux.append((in_p, end_p, in_m, end_m))
-        return choice.astype(jnp.int8), (tuple(aux), f.contact_mu)
+        return choice.astype(jnp.int8), (tuple(aux), f.contact_mu, logps[0] + logps[1])
 
     def followers(self, ctx, aux, accepted):
-        trains, contact_mu = aux
+        trains, contact_mu, _ = aux
         shape = ctx.occ.shape
         goes = []
         for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip((1, 2), trains)):
@@ -139,9 +152,6 @@ class Friction3DRule(FrictionRule):
         out = list(accepted)
         out[FIRST_SLIDE - 1:] = _carry_stacks3d(ctx, accepted, self.moves, goes, contact_mu)
         return out
-
-    def runout_bound(self, height):
-        return None
 
 
 def _run_lines(cand, train, free):
@@ -215,10 +225,46 @@ def _carry_stacks3d(ctx, accepted, moves, goes, contact_mu):
     return [mv[:, j] for j in range(4)]
 
 
+@dataclass(frozen=True)
+class StochasticFriction3DRule(Friction3DRule, StochasticFrictionRule):
+    """The 3D friction rule with random slide decisions (the 3D score-function twin).
+
+    As :class:`jaxca.rules.friction.StochasticFrictionRule` in 2D: every
+    pushed chain along an x-line or a y-line slides with probability
+    sigmoid(E / tau), E its largest end-part excess over friction
+    (:func:`jaxca.rules.friction._random_bodies`).  The decisions along x
+    and along y draw on independent 16-bit uniforms (the low and the high
+    half of the extra 32-bit plane), so a corner grain heading an x-chain
+    and a y-chain makes two independent decisions, and ``aux[-1]``, the
+    summed log-probability, is that of the sampled decisions.  (The +a and
+    -a views of a line share a half, but no cell heads chains both ways: its
+    two neighbours on the line would be vacant, so no grain pushing it is at
+    rest, and its push and both carries along the line are 0.)  Squeezed
+    and cross-axis trains are then cancelled as in the exact rule.  Traced
+    ``tau`` (grain weights) joins the three mu; as tau -> 0 the rule
+    becomes :data:`FRICTION3D` (same random fields, the extra plane last).
+    """
+
+    extra_bits: int = 32
+
+    def _bodies(self, ctx, excess, pushed, vacant_next, load, axis, flipped):
+        half = (ctx.extra >> (16 * (axis - 1))) & 0xFFFF
+        u = _lines((half.astype(jnp.float32) + 0.5) / 65536.0, axis)
+        return _random_bodies(excess, pushed, vacant_next, load, flip(u) if flipped else u, ctx.params["tau"])
+
+
 FRICTION3D = Friction3DRule(
     name="friction3d",
     moves=MOVES_3D + SLIDES_3D,
     ranks=RANKS_3D + (3, 3, 3, 3),
+    ndim=3,
+    coin_bits=16,
+)
+
+STOCHASTIC_FRICTION3D = StochasticFriction3DRule(
+    name="friction3d-stochastic",
+    moves=FRICTION3D.moves,
+    ranks=FRICTION3D.ranks,
     ndim=3,
     coin_bits=16,
 )
