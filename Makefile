@@ -17,5 +17,6 @@ install: $(VENV)/.installed
 run: $(VENV)/.installed
 	$(PY) -m calibrate fit --out out/fit
 
+# Two pytest-xdist workers, one test file each at a time (the tests of a file share their compilations).
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile

@@ -62,8 +62,8 @@ def build_parser():
     f.add_argument("--steps", type=int, default=150, help="relaxed, score: fixed horizon of every run")
     f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
     f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (exact"
-                   " checks of relaxed, members of score, grid points, cma candidates); default 32; with --dim 3, 2 (grid, cma)"
-                   " or 8 (score)")
+                   " checks of relaxed, members of score, grid points, cma candidates); default 32; with --dim 3,"
+                   " 2 (grid, cma) or 8 (score)")
     f.add_argument("--validate-seeds", type=int, default=None, help="ensemble size of the final exact check"
                    " (default 256; 64 with --dim 3)")
     _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
@@ -181,7 +181,7 @@ DIM_DEFAULTS = {2: {"method": "relaxed", "points": 7, "seeds": 32, "validate_see
                 3: {"method": "grid", "points": 5, "seeds": 2, "validate_seeds": 64}}
 """Defaults that depend on --dim: a 3D exact run costs about 30 times a 2D one (docs/3d/README.md)."""
 SCORE_SEEDS_3D = 8
-"""--seeds of a 3D score fit: its leave-one-out baseline needs a few members (about 70 s an iteration)."""
+"""--seeds of a 3D score fit: its leave-one-out baseline needs a few members (about 60 s an iteration)."""
 
 
 def run_fit(args) -> dict:

@@ -148,14 +148,17 @@ def test_fit_cli_dim3_has_the_2d_json_and_validates_on_the_exact_3d_ca(tmp_path)
 
 
 def test_fit_cli_dim3_score_fits_with_the_stochastic_3d_rule(tmp_path):
-    """Two Adam steps of the 3D score fit: the small 3D pile (46 mm) is narrower than 60 mm, so mu_grain falls."""
+    """Two Adam steps of the 3D score fit from mu_grain 0.5, where the small 3D pile (51 mm) is narrower than the
+    60 mm target and the crest is steep in mu_grain (tests/test_score.py), so mu_grain falls."""
     import json
 
     out = tmp_path / "s3"
-    assert main(["fit", "--quiet", "--small", "--dim", "3", "--method", "score", "--fit", "mu_grain", "--iters", "2",
-                 "--seeds", "8", "--steps", "40", "--lr", "0.5", "--target-width-mm", "60", "--height-weight", "0",
-                 "--validate-seeds", "4", "--out", str(out), "--json"]) == 0
+    assert main(["fit", "--quiet", "--small", "--dim", "3", "--method", "score", "--fit", "mu_grain",
+                 "--start-mu-grain", "0.5", "--iters", "2", "--seeds", "32", "--steps", "40", "--lr", "0.5",
+                 "--target-width-mm", "60", "--height-weight", "0", "--validate-seeds", "4", "--out", str(out),
+                 "--json"]) == 0
     d = json.loads((out / "fit.json").read_text())
     assert d["method"] == "score" and d["dim"] == 3 and len(d["loss_history"]) == 2
-    assert d["mu"]["mu_grain"] < 0.9 and d["mu"]["mu_floor"] == 0.43
+    # mu_grain 0.5 -> 0.373 -> 0.288 when written; with 8 seeds the first estimate had the wrong sign, hence 32.
+    assert d["mu"]["mu_grain"] < 0.5 and d["mu"]["mu_floor"] == 0.43
     assert d["exact"]["seeds"] == 4 and np.isfinite(d["exact"]["width_mm"]["mean"])
