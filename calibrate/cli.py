@@ -178,18 +178,24 @@ def _tau(args, start, end):
 
 
 DIM_DEFAULTS = {2: {"method": "relaxed", "points": 7, "seeds": 32, "validate_seeds": 256},
-                3: {"method": "grid", "points": 5, "seeds": 2, "validate_seeds": 64}}
-"""Defaults that depend on --dim: a 3D exact run costs about 30 times a 2D one (docs/3d/README.md)."""
-SCORE_SEEDS_3D = 8
-"""--seeds of a 3D score fit: its leave-one-out baseline needs a few members (about 60 s an iteration)."""
+                3: {"method": "grid", "points": 5, "seeds": {"score": 8, None: 2}, "validate_seeds": 64}}
+"""Defaults that depend on --dim (a dict picks by the method, None for the others): a 3D exact run costs about
+30 times a 2D one (docs/3d/README.md); a 3D score fit's leave-one-out baseline needs a few members (about 60 s
+an iteration at 8)."""
+
+
+def fill_dim_defaults(args):
+    """Set the options left ``None`` on the command line from :data:`DIM_DEFAULTS` (in place; returns ``args``)."""
+    for name, value in DIM_DEFAULTS[args.dim].items():  # "method" first: the others may depend on it
+        if isinstance(value, dict):
+            value = value.get(args.method, value[None])
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    return args
 
 
 def run_fit(args) -> dict:
-    if args.dim == 3 and args.method == "score" and args.seeds is None:
-        args.seeds = SCORE_SEEDS_3D
-    for name, value in DIM_DEFAULTS[args.dim].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
+    fill_dim_defaults(args)
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
     if not 0 <= args.seed < 2**32:

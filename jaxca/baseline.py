@@ -461,13 +461,13 @@ FRICTION3D_RANKS = RANKS_3D + (3, 3, 3, 3)
 
 
 def _rows(a, axis):
-    """Layers ``(B, nx, ny)`` -> 2D ``(rows, n)``: every line along ``axis`` (1 = x, 2 = y) as a row."""
+    """Every line along ``axis`` of an array as a row of 2D ``(rows, n)`` (layers ``(B, nx, ny)``: 1 = x, 2 = y)."""
     a = np.moveaxis(a, axis, -1)
     return a.reshape(-1, a.shape[-1])
 
 
 def _unrows(a, shape, axis):
-    """Inverse of :func:`_rows` for an array of ``shape``."""
+    """Inverse of :func:`_rows` (and of :func:`_lines3` with ``axis + 1``) for an array of ``shape``."""
     moved = list(shape)
     moved.append(moved.pop(axis))
     return np.moveaxis(a.reshape(moved), -1, axis)
@@ -475,15 +475,7 @@ def _unrows(a, shape, axis):
 
 def _lines3(a, axis):
     """``(B, nz, nx, ny)`` -> ``(B, lines, n)``: the lines along ``axis`` (1 = x, 2 = y) of each member as rows."""
-    a = np.moveaxis(a, axis + 1, -1)
-    return a.reshape(a.shape[0], -1, a.shape[-1])
-
-
-def _unlines3(a, shape, axis):
-    """Inverse of :func:`_lines3`."""
-    moved = list(shape)
-    moved.append(moved.pop(axis + 1))
-    return np.moveaxis(a.reshape(moved), -1, axis + 1)
+    return _rows(a, axis + 1).reshape(a.shape[0], -1, a.shape[axis + 1])
 
 
 def _flip(a):
@@ -638,7 +630,7 @@ def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, count
     trains = [_trains3d(f, blocked, axis) for axis in (1, 2)]
     # A grain in an x-train and a y-train slides along the axis with the larger |D_a| + c_+a + c_-a
     # (a tie goes to x on the low coin bit); the train along the other axis is cancelled.
-    member = [_unlines3(t[0], shape, ax) | _unlines3(_flip(t[2]), shape, ax) for t, ax in zip(trains, (1, 2))]
+    member = [_unrows(t[0], shape, ax + 1) | _unrows(_flip(t[2]), shape, ax + 1) for t, ax in zip(trains, (1, 2))]
     score = [np.abs(f["push"][a]) + f["carry"][2 * a] + f["carry"][2 * a + 1] for a in (0, 1)]
     prefer_x = (score[0] > score[1]) | ((score[0] == score[1]) & ((u & np.uint32(1)) == 1))
     both = member[0] & member[1]
@@ -650,8 +642,8 @@ def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, count
         in_p = in_p & _no_squeezed(in_p, end_p, lost)
         in_m = in_m & _no_squeezed(in_m, end_m, _flip(lost))
         idx = np.arange(in_p.shape[-1])
-        head_p = _unlines3(in_p & (end_p == idx), shape, axis)
-        head_m = _unlines3(_flip(in_m & (end_m == idx)), shape, axis)
+        head_p = _unrows(in_p & (end_p == idx), shape, axis + 1)
+        head_m = _unrows(_flip(in_m & (end_m == idx)), shape, axis + 1)
         first = len(MOVES_3D) + 1 + 2 * a
         choice = np.where(choice > 0, choice, np.where(head_p, first, np.where(head_m, first + 1, 0)))
         kept.append((in_p, end_p, in_m, end_m))
@@ -662,8 +654,8 @@ def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, count
     for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip((1, 2), kept)):
         acc_p = _lines3(accepted[len(MOVES_3D) + 2 * a], axis)
         acc_m = _flip(_lines3(accepted[len(MOVES_3D) + 2 * a + 1], axis))
-        goes.append(_unlines3(in_p & np.take_along_axis(acc_p, end_p, axis=-1), shape, axis))
-        goes.append(_unlines3(_flip(in_m & np.take_along_axis(acc_m, end_m, axis=-1)), shape, axis))
+        goes.append(_unrows(in_p & np.take_along_axis(acc_p, end_p, axis=-1), shape, axis + 1))
+        goes.append(_unrows(_flip(in_m & np.take_along_axis(acc_m, end_m, axis=-1)), shape, axis + 1))
     slides = _carry_stacks3d(occ, solid, accepted, goes, f["contact_mu"], mu_grain)
     if counts is not None:
         slid, in_trains = sum(int(m.sum()) for m in slides), sum(int(g.sum()) for g in goes)

@@ -162,3 +162,14 @@ def test_fit_cli_dim3_score_fits_with_the_stochastic_3d_rule(tmp_path):
     # mu_grain 0.5 -> 0.373 -> 0.288 when written; with 8 seeds the first estimate had the wrong sign, hence 32.
     assert d["mu"]["mu_grain"] < 0.5 and d["mu"]["mu_floor"] == 0.43
     assert d["exact"]["seeds"] == 4 and np.isfinite(d["exact"]["width_mm"]["mean"])
+
+
+@pytest.mark.parametrize("argv, method, seeds", [
+    ([], "relaxed", 32), (["--dim", "3"], "grid", 2), (["--dim", "3", "--method", "cma"], "cma", 2),
+    (["--dim", "3", "--method", "score"], "score", 8), (["--dim", "3", "--method", "score", "--seeds", "5"], "score", 5),
+])
+def test_fit_defaults_depend_on_dim_and_method(argv, method, seeds):
+    from calibrate.cli import build_parser, fill_dim_defaults
+
+    args = fill_dim_defaults(build_parser().parse_args(["fit", *argv]))
+    assert (args.method, args.seeds) == (method, seeds)
