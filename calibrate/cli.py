@@ -11,6 +11,7 @@ import numpy as np
 from calibrate.fit import cma_fit, grid_fit, plot_fit, relaxed_fit, score_fit
 from calibrate.targets import Target
 from jaxca.cli import OneLineParser, run_main
+from jaxca.paper import CREST_MM, MEASURED_MU
 
 
 def _common_flags(sp, out_help):
@@ -29,8 +30,8 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     f = sub.add_parser("fit", help="fit mu to a crest; the fitted mu is checked on the exact CA",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    f.add_argument("--target-width-mm", type=float, default=155.0, help="crest width to match (Table 3)")
-    f.add_argument("--target-height-mm", type=float, default=30.0, help="crest height to match (Table 3)")
+    f.add_argument("--target-width-mm", type=float, default=CREST_MM[0], help="crest width to match (Table 3)")
+    f.add_argument("--target-height-mm", type=float, default=CREST_MM[1], help="crest height to match (Table 3)")
     f.add_argument("--width-weight", type=float, default=1.0, help="loss weight of the width error")
     f.add_argument("--height-weight", type=float, default=1.0, help="loss weight of the height error")
     f.add_argument("--dim", type=int, choices=(2, 3), default=2,
@@ -44,8 +45,8 @@ def build_parser():
                    " exact CA (needs the 'cma' package).  Default: relaxed in 2D, grid in 3D (the relaxation is 2D"
                    " only; score works in 3D too)")
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
-    f.add_argument("--start-mu-grain", type=float, default=0.9, help="starting mu_grain (Table 4)")
-    f.add_argument("--start-mu-floor", type=float, default=0.43, help="starting mu_floor (Table 4)")
+    f.add_argument("--start-mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="starting mu_grain (Table 4)")
+    f.add_argument("--start-mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="starting mu_floor (Table 4)")
     f.add_argument("--points", type=int, default=None, help="grid: points per coefficient per round (default 7;"
                    " 5 with --dim 3)")
     f.add_argument("--popsize", type=int, default=8, help="cma: candidates per generation")
@@ -80,8 +81,8 @@ def build_parser():
     ls.add_argument("--seeds", type=int, default=32, help="ensemble size per grid point")
     ls.add_argument("--truth", default="0.7,0.35", help="mu_grain,mu_floor of a synthetic target made by the exact"
                     " CA (256 seeds); '' for none")
-    ls.add_argument("--target-width-mm", type=float, default=155.0, help="measured crest width (Table 3)")
-    ls.add_argument("--target-height-mm", type=float, default=30.0, help="measured crest height (Table 3)")
+    ls.add_argument("--target-width-mm", type=float, default=CREST_MM[0], help="measured crest width (Table 3)")
+    ls.add_argument("--target-height-mm", type=float, default=CREST_MM[1], help="measured crest height (Table 3)")
     _common_flags(ls, "folder for landscape.json and landscape.png")
     rp = sub.add_parser("report", help="error against run time for every method, and the stability suite",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)

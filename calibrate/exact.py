@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from jaxca import scenes
 from jaxca.rules import FRICTION, FRICTION3D
-from jaxca.rules.friction import MEASURED_MU
+from jaxca.paper import MEASURED_MU
 from jaxca.sweeps import ensemble_crests
 
 DIMS = (2, 3)

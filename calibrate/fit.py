@@ -37,7 +37,8 @@ import numpy as np
 
 from calibrate.exact import crest_at
 from calibrate.targets import EXPERIMENT, Target
-from jaxca.rules.friction import MEASURED_MU, check_mu
+from jaxca.paper import MEASURED_MU
+from jaxca.rules.friction import check_mu
 
 BOUNDS = {"mu_grain": (0.1, 1.5), "mu_floor": (0.1, 1.5), "mu_wall": (0.1, 1.5)}
 """Box the fit searches, per coefficient (the range of the paper's Table 4

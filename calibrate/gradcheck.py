@@ -30,7 +30,7 @@ from calibrate.fit import loss
 from calibrate.relaxed import relaxed_gradient
 from calibrate.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
-from jaxca.rules.friction import MEASURED_MU
+from jaxca.paper import MEASURED_MU
 
 POINTS = ({"mu_grain": 0.9, "mu_floor": 0.25}, {"mu_grain": 0.6, "mu_floor": 0.3}, {"mu_grain": 1.2, "mu_floor": 0.2})
 """Where the default check is made: on the steep width-vs-mu_floor flank and

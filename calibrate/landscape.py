@@ -13,7 +13,7 @@ import numpy as np
 from calibrate.exact import crest_at
 from calibrate.fit import BOUNDS, loss, plot_landscape
 from calibrate.targets import Target
-from jaxca.rules.friction import MEASURED_MU
+from jaxca.paper import MEASURED_MU
 
 
 def crest_grid(points=11, seeds=32, seed=0, scene=None, bounds=None, progress=False) -> dict:

@@ -33,7 +33,7 @@ from calibrate.relaxed import relaxed_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.relax import soft_crest_mm
 from jaxca.relax_friction import relaxed_friction_run
-from jaxca.rules.friction import MEASURED_MU
+from jaxca.paper import MEASURED_MU
 
 SMALL = small_scene()
 

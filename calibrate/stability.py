@@ -131,7 +131,7 @@ def case_stiff_region(quick):
     """Fits started on either side of the steep width-vs-mu_floor flank stay bounded and do not diverge."""
     from calibrate.fit import relaxed_fit, validate
     from calibrate.targets import Target
-    from jaxca.rules.friction import MEASURED_MU
+    from jaxca.paper import MEASURED_MU
 
     target = Target(110.0, 30.0, 1.0, 0.0)
     rows = []

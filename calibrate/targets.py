@@ -4,13 +4,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from jaxca.paper import CREST_MM
+
 
 @dataclass(frozen=True)
 class Target:
     """A crest to match: width and height in mm, with optional loss weights."""
 
-    width_mm: float = 155.0
-    height_mm: float = 30.0
+    width_mm: float = CREST_MM[0]
+    height_mm: float = CREST_MM[1]
     width_weight: float = 1.0
     height_weight: float = 1.0
 
@@ -25,7 +27,7 @@ class Target:
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
 
 
-EXPERIMENT = Target(155.0, 30.0)
+EXPERIMENT = Target(*CREST_MM)
 """Table 3: mean of five pipe lifts, 155 mm wide and 30 mm high."""
 
 

@@ -43,7 +43,7 @@ import numpy as np
 
 from jaxca import baseline, engine, packed, scenes
 from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
-from jaxca.rules.friction import MEASURED_MU
+from jaxca.paper import CREST_MM, MEASURED_MU
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
             seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16), friction3d_steps=8, repeat=3,
@@ -169,12 +169,11 @@ def relaxed_case(cfg, say=print):
 
     scene = cylinder_scene()
     steps = cfg["relaxed_steps"]
-    theta = {"mu_grain": jnp.float32(0.9), "mu_floor": jnp.float32(0.43), "mu_wall": jnp.float32(0.43),
-             "tau": jnp.float32(0.5)}
+    theta = {**{k: jnp.float32(v) for k, v in MEASURED_MU.items()}, "tau": jnp.float32(0.5)}
 
     def loss(th):
         w, h = soft_crest_mm(relaxed_friction_run(scene, th, steps))
-        return ((w - 155.0) / 155.0) ** 2 + ((h - 30.0) / 30.0) ** 2
+        return ((w - CREST_MM[0]) / CREST_MM[0]) ** 2 + ((h - CREST_MM[1]) / CREST_MM[1]) ** 2
 
     fwd = jax.jit(loss)
     grad = jax.jit(jax.value_and_grad(loss))

@@ -12,7 +12,8 @@ import numpy as np
 from jaxca import metrics, scenes
 from jaxca.engine import simulate
 from jaxca.rules import RULES, get_rule
-from jaxca.rules.friction import MEASURED_MU, check_mu
+from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.rules.friction import check_mu
 from jaxca.tilt import onset_angle
 
 
@@ -302,7 +303,7 @@ def run_simulate(args) -> dict:
             plot_heap3d(res.occ[0], args.plot, title=f"{scene.name}, {rule.name} rule, member 0")
         else:
             plot_result(res, args.plot, title=f"{scene.name}, {rule.name} rule, {args.seeds} seeds",
-                        target=(155.0, 30.0) if scene.name == "cylinder" else None)
+                        target=CREST_MM if scene.name == "cylinder" else None)
         out["plot"] = args.plot
     if args.animate:
         from jaxca.engine import trajectory
@@ -310,7 +311,7 @@ def run_simulate(args) -> dict:
 
         frames = trajectory(scene, rule, seed=args.seed, params=params, max_steps=args.max_steps,
                             every=args.animate_every)
-        target = (155.0, 30.0) if scene.name.startswith("cylinder") else None  # the rice crest (Table 3)
+        target = CREST_MM if scene.name.startswith("cylinder") else None  # the rice crest (Table 3)
         animate(frames, args.animate, scene=scene, title=f"{scene.name}, {rule.name}", target=target)
         out["animation"] = {"path": args.animate, "frames": len(frames)}
     return out

@@ -26,6 +26,8 @@ from typing import Optional
 
 import numpy as np
 
+from jaxca.paper import PIPE_DIAMETER_MM
+
 
 def _freeze(a: Optional[np.ndarray]) -> Optional[np.ndarray]:
     if a is None:
@@ -209,8 +211,6 @@ def cylinder(
     )
 
 
-PIPE_DIAMETER_MM = 71.5
-PIPE_HEIGHT_MM = 50.0
 
 
 def cylinder3d(diameter: float = PIPE_DIAMETER_MM / 3.5, height: int = 14, margin: Optional[int] = None) -> Scene:

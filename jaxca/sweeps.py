@@ -12,6 +12,7 @@ import numpy as np
 from jaxca import metrics
 from jaxca.engine import ensemble_keys, simulate
 from jaxca.lattice import CELL_MM
+from jaxca.paper import CREST_MM, SIM_I_MM, SIM_II_MM
 
 
 def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000, progress=False,
@@ -91,9 +92,9 @@ def monotone_violations(means, sems, increasing: bool, z: float = 3.0) -> list:
 
 
 PAPER_MARKS = (
-    ("experiment (Table 3)", 155.0, 30.0, {"color": "k", "ls": "--"}),
-    ("paper Sim I (gravity)", 122.5, 49.0, {"color": "C7", "ls": ":"}),
-    ("paper Sim II (friction)", 164.5, 38.5, {"color": "C3", "ls": "-."}),
+    ("experiment (Table 3)", *CREST_MM, {"color": "k", "ls": "--"}),
+    ("paper Sim I (gravity)", *SIM_I_MM, {"color": "C7", "ls": ":"}),
+    ("paper Sim II (friction)", *SIM_II_MM, {"color": "C3", "ls": "-."}),
 )
 """Horizontal reference lines: label, width mm, height mm, line style."""
 

@@ -14,7 +14,7 @@ import time
 from calibrate.exact import default_scene
 from jaxca import FRICTION, metrics, plotting, scenes, simulate
 from jaxca.rules import FRICTION3D
-from jaxca.rules.friction import MEASURED_MU
+from jaxca.paper import MEASURED_MU
 
 OUT = os.path.dirname(os.path.abspath(__file__))
 SEEDS = 64

@@ -53,14 +53,12 @@ import numpy as np
 
 from jaxca.forces import PUSH_K, force_pass
 from jaxca.lattice import neighbour, scan_x
+from jaxca.paper import MEASURED_MU
 from jaxca.rules.base import GravityRule
 from jaxca.rules.moore import moore_choice
 
 SLIDE_RIGHT, SLIDE_LEFT = 4, 5
 
-MEASURED_MU = {"mu_grain": 0.9, "mu_floor": 0.43, "mu_wall": 0.43}
-"""Defaults: Table 4 (grain-grain 0.9, grain-floor 0.43).  The paper gives no
-grain-wall value; the floor value is used for the wall."""
 
 
 def check_mu(name, value):
