@@ -8,7 +8,12 @@ import sys
 
 import numpy as np
 
-from calibrate.fit import cma_fit, grid_fit, plot_fit, relaxed_fit, score_fit
+from calibrate import landscape
+from calibrate.exact import crest_at, default_scene, small_scene
+from calibrate.fit import cma_fit, grid_fit, reachability_warning, relaxed_fit, score_fit
+from calibrate.gradcheck import gradient_check, table
+from calibrate.plots import plot_fit
+from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
 from jaxca.cli import OneLineParser, run_main
 from jaxca.paper import CREST_MM, MEASURED_MU
@@ -96,23 +101,16 @@ def build_parser():
 
 
 def run_report(args) -> dict:
-    from calibrate.report import build_report
-
     if args.fits and not os.path.isdir(args.fits):
         raise ValueError(f"--fits {args.fits}: no such folder")
     return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits)
 
 
 def _report_text(args, out) -> str:
-    from calibrate.report import summary_md
-
     return summary_md(out) + f"\nwritten to {args.out}/"
 
 
 def run_landscape(args) -> dict:
-    from calibrate import landscape
-    from calibrate.exact import crest_at
-
     if args.points < 2 or args.seeds < 1:
         raise ValueError(f"need --points >= 2 and --seeds >= 1, got {args.points}, {args.seeds}")
     targets = [("experiment", Target(args.target_width_mm, args.target_height_mm), None)]
@@ -156,8 +154,6 @@ def _landscape_text(args, out) -> str:
 
 
 def run_gradcheck(args) -> dict:
-    from calibrate.gradcheck import gradient_check, table
-
     if not (np.isfinite(args.h) and 0 < args.h < 0.1):
         raise ValueError(f"h must be in (0, 0.1), got {args.h}")
     out = gradient_check(seeds=args.seeds, batches=args.batches, h=args.h, seed=args.seed, progress=not args.quiet)
@@ -213,9 +209,6 @@ def run_fit(args) -> dict:
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
-    from calibrate.exact import default_scene, small_scene
-    from calibrate.fit import reachability_warning
-
     scene = (small_scene if args.small else default_scene)(args.dim)
     warning = reachability_warning(target, scene)
     if args.out:

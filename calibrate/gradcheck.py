@@ -1,7 +1,7 @@
 """Gradient check: both estimators against finite differences of the exact-ensemble loss.
 
 At each point mu and for each coefficient theta it measures d(loss)/d(theta)
-of the loss of the ensemble-mean crest (:func:`calibrate.fit.loss`, target
+of the loss of the ensemble-mean crest (:func:`calibrate.loss.loss`, target
 155 x 30 mm by default) four ways:
 
 * ``fd``: central finite differences of the *exact* CA with common random
@@ -23,10 +23,11 @@ from __future__ import annotations
 import sys
 import time
 
+import jax
 import numpy as np
 
 from calibrate.exact import crest_at, default_scene
-from calibrate.fit import loss
+from calibrate.loss import loss
 from calibrate.relaxed import relaxed_gradient
 from calibrate.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
@@ -55,8 +56,7 @@ def _fd(points, h, seeds, seed, target, scene, progress):
             lw, lh, uw, uh = ev["width_all"][lo], ev["height_all"][lo], ev["width_all"][hi], ev["height_all"][hi]
             g = (loss(uw.mean(), uh.mean(), target) - loss(lw.mean(), lh.mean(), target)) / (2 * h)
             mw, mh = (lw.mean() + uw.mean()) / 2, (lh.mean() + uh.mean()) / 2
-            a = 2 * target.width_weight * (mw - target.width_mm) / target.width_mm**2
-            b = 2 * target.height_weight * (mh - target.height_mm) / target.height_mm**2
+            a, b = (float(v) for v in jax.grad(loss, argnums=(0, 1))(float(mw), float(mh), target))
             per = (a * (uw - lw) + b * (uh - lh)) / (2 * h)
             row[n] = {"value": float(g), "sem": float(per.std(ddof=1) / np.sqrt(len(per))),
                       "crest_minus": [float(lw.mean()), float(lh.mean())],

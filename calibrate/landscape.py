@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.exact import crest_at
-from calibrate.fit import BOUNDS, loss, plot_landscape
+from calibrate.loops import BOUNDS
+from calibrate.loss import loss
+from calibrate.plots import plot_landscape
 from calibrate.targets import Target
 from jaxca.paper import MEASURED_MU
 
@@ -45,7 +47,7 @@ def plateau_fraction(grid: dict, tol=1e-9) -> float:
 
 def plot(grids, titles, path, marks=None):
     """One landscape panel per target."""
-    from jaxca.plotting import plt
+    from jaxca.plotting import plt  # deferred: matplotlib is heavy and only the figure needs it
 
     fig, axes = plt.subplots(1, len(grids), figsize=(5.6 * len(grids), 4.4), constrained_layout=True, squeeze=False)
     for k, (g, t) in enumerate(zip(grids, titles)):

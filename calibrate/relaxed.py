@@ -4,7 +4,7 @@ The state is an occupancy probability and every friction decision a
 sigmoid of temperature tau (:mod:`jaxca.relax_friction`).  After ``steps``
 relaxed steps the soft crest (:func:`jaxca.relax.soft_crest_mm`: the
 expected footprint count and a softmax column maximum) gives the loss of
-:func:`calibrate.fit.loss`, and ``jax.grad`` through the checkpointed
+:func:`calibrate.loss.loss`, and ``jax.vjp`` through the checkpointed
 ``lax.scan`` gives its gradient.  One deterministic run per evaluation, no
 seeds.
 
@@ -27,6 +27,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.engine import resolve_params
 from jaxca.relax import soft_crest_mm
@@ -41,13 +42,12 @@ def _estimator(scene, steps: int, detach_forces: bool):
         w, h = soft_crest_mm(p)
         return jnp.stack([w, h]), jnp.sum(p)
 
-    def fn(theta, tw, th, ww, wh, ext, use_ext):
+    def fn(theta, target, ext, use_ext):
         (wh_rel, vjp, mass) = jax.vjp(crest, theta, has_aux=True)
         # Loss residual: of the relaxed crest itself, or of an external (exact-CA) crest.
-        w, h = jnp.where(use_ext, ext, wh_rel)
-        ct = jnp.stack([2 * ww * (w - tw) / tw**2, 2 * wh * (h - th) / th**2])
-        loss = ww * ((w - tw) / tw) ** 2 + wh * ((h - th) / th) ** 2
-        return loss, wh_rel, mass, vjp(ct)[0]
+        c = jnp.where(use_ext, ext, wh_rel)
+        value, dl_dc = jax.value_and_grad(lambda c: loss(c[0], c[1], target))(c)
+        return value, wh_rel, mass, vjp(dl_dc)[0]  # J_relaxed^T dL/dcrest
 
     return jax.jit(fn)
 
@@ -76,7 +76,6 @@ def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=
     theta = {k: v[0] for k, v in p.items()}
     use_ext = exact_crest is not None
     ext = jnp.asarray(exact_crest if use_ext else (0.0, 0.0), jnp.float32)
-    loss, crest, mass, g = _estimator(scene, int(steps), bool(detach_forces))(
-        theta, target.width_mm, target.height_mm, target.width_weight, target.height_weight, ext, use_ext)
+    value, crest, mass, g = _estimator(scene, int(steps), bool(detach_forces))(theta, target, ext, use_ext)
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": float(crest[0]),
-            "height_mm": float(crest[1]), "loss": float(loss), "mass": float(mass)}
+            "height_mm": float(crest[1]), "loss": float(value), "mass": float(mass)}

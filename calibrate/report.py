@@ -29,7 +29,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from calibrate.exact import crest_at, default_scene, small_scene
+from calibrate.fit import cma_fit, grid_fit, relaxed_fit, score_fit
+from calibrate.loops import TraceRow
+from calibrate.loss import loss
 from calibrate.relaxed import relaxed_gradient
+from calibrate.score import score_gradient
+from calibrate.stability import run_suite
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.relax import soft_crest_mm
 from jaxca.relax_friction import relaxed_friction_run
@@ -82,9 +87,6 @@ def relaxed_bias(scene, mu, taus, horizons, exact_ref):
 
 
 def score_error(scene, mu, seeds_list, batches, fd_seeds, target, tau=0.05, steps=150, h=0.05):
-    from calibrate.fit import loss
-    from calibrate.score import score_gradient
-
     ev = crest_at([{**mu, "mu_floor": mu["mu_floor"] - h}, {**mu, "mu_floor": mu["mu_floor"] + h}],
                   seeds=fd_seeds, scene=scene)
     fd = float((loss(ev["width_mm"][1], ev["height_mm"][1], target)
@@ -105,14 +107,12 @@ def score_error(scene, mu, seeds_list, batches, fd_seeds, target, tau=0.05, step
 
 def _curve(name, d, target, scene, small):
     """Exact crest error against cumulative wall time from a fit's JSON record."""
-    traj = np.asarray(d["trajectory"])
-    nn = len(d["grid"]["names"])
+    rows = [TraceRow.from_flat(row, d["grid"]["names"], l, 0.0) for row, l in zip(d["trajectory"], d["loss_history"])]
     if name == "score":  # its trajectory holds the stochastic crest: measure the exact one at each iterate
-        mus = [dict(MEASURED_MU, **dict(zip(d["grid"]["names"], row[:nn]))) for row in traj]
-        ev = crest_at(mus, seeds=8 if small else 32, seed=2, scene=scene)
+        ev = crest_at([dict(MEASURED_MU, **r.mu) for r in rows], seeds=8 if small else 32, seed=2, scene=scene)
         w, h = ev["width_mm"], ev["height_mm"]
     else:
-        w, h = traj[:, -2], traj[:, -1]
+        w, h = [r.width_mm for r in rows], [r.height_mm for r in rows]
     err = np.hypot(np.asarray(w) - target.width_mm, np.asarray(h) - target.height_mm)
     return {"wall_s": list(map(float, d["iteration_wall_s"])), "error_mm": err.tolist(),
             "final_error_mm": float(np.hypot(*d["exact"]["error_mm"].values())), "total_wall_s": d["wall_s"],
@@ -126,8 +126,6 @@ def calibration_curves(scene, target, scale, progress, fits_dir=None):
     (as written by ``docs/calibration/run.py`` on this machine) instead of
     being run again.
     """
-    from calibrate import fit as F
-
     if fits_dir is not None:
         out = {}
         for name in ("relaxed", "score", "grid", "cma"):
@@ -142,13 +140,13 @@ def calibration_curves(scene, target, scale, progress, fits_dir=None):
     small = scale == 0.0
     kw = dict(scene=scene, validate_seeds=16 if small else 256, progress=progress)
     runs = {
-        "relaxed": lambda: F.relaxed_fit(target, iters=3 if small else 20, check_seeds=8 if small else 32,
+        "relaxed": lambda: relaxed_fit(target, iters=3 if small else 20, check_seeds=8 if small else 32,
                                          steps=60 if small else 150, **kw),
-        "score": lambda: F.score_fit(target, iters=2 if small else 10, seeds=8 if small else 32,
+        "score": lambda: score_fit(target, iters=2 if small else 10, seeds=8 if small else 32,
                                      steps=60 if small else 150, **kw),
-        "grid": lambda: F.grid_fit(target, points=3 if small else 7, rounds=1 if small else 3,
+        "grid": lambda: grid_fit(target, points=3 if small else 7, rounds=1 if small else 3,
                                    seeds=8 if small else 32, **kw),
-        "cma": lambda: F.cma_fit(target, iters=2 if small else 8, popsize=4 if small else 8,
+        "cma": lambda: cma_fit(target, iters=2 if small else 8, popsize=4 if small else 8,
                                  seeds=8 if small else 32, **kw),
     }
     out = {}
@@ -163,7 +161,7 @@ def calibration_curves(scene, target, scale, progress, fits_dir=None):
 
 
 def plot(rep, path):
-    from jaxca.plotting import plt
+    from jaxca.plotting import plt  # deferred: matplotlib is heavy and only the figure needs it
 
     fig, ax = plt.subplots(2, 2, figsize=(11, 8.5), constrained_layout=True)
     a = ax[0, 0]
@@ -257,7 +255,6 @@ def summary_md(rep) -> str:
 
 
 def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=True, fits_dir=None) -> dict:
-    from calibrate.stability import run_suite
 
     cfg = QUICK if quick else FULL
     scene = SMALL if quick else default_scene()

@@ -29,34 +29,12 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
-from jaxca.lattice import CELL_MM
-from jaxca.metrics import footprint_extent
+from jaxca.metrics import crest_mm
 from jaxca.rules.friction import STOCHASTIC_FRICTION
-from jaxca.rules.friction3d import STOCHASTIC_FRICTION3D
-
-
-def _crest_cells(occ):
-    """(width, height) in cells of one binary lattice, as floats (traceable, no gradient).
-
-    2D ``(nz, nx)``: the footprint's width.  3D ``(nz, nx, ny)``: the mean
-    footprint extent over :data:`jaxca.metrics.DIRECTIONS` directions (the
-    deposit diameter of :func:`jaxca.metrics.crest3d`).  The height is the
-    top grain's layer.
-    """
-    nz, nx = occ.shape[:2]
-    foot = occ[0]
-    if occ.ndim == 3:
-        width = jnp.mean(footprint_extent(foot, xp=jnp))
-    else:
-        idx = jnp.arange(nx)
-        lo = jnp.min(jnp.where(foot, idx, nx))
-        hi = jnp.max(jnp.where(foot, idx, -1))
-        width = jnp.where(hi >= lo, hi - lo + 1, 0)
-    z = jnp.arange(1, nz + 1).reshape((nz,) + (1,) * (occ.ndim - 1))
-    height = jnp.max(jnp.where(occ, z, 0))
-    return width.astype(jnp.float32), height.astype(jnp.float32)
+from jaxca.rules.friction import STOCHASTIC_FRICTION3D
 
 
 def stochastic_rule_for(scene):
@@ -76,25 +54,25 @@ def _estimator(scene, steps: int):
             return new, aux[-1]
 
         final, logps = jax.lax.scan(body, State(occ0, jnp.int32(0)), None, length=steps)
-        w, h = _crest_cells(final.occ)
-        return w * CELL_MM, h * CELL_MM, jnp.sum(logps)
+        w, h = crest_mm(final.occ, scene.ndim)  # the crest metric of jaxca.metrics, traced (no gradient)
+        return w.astype(jnp.float32), h.astype(jnp.float32), jnp.sum(logps)
 
-    def surrogate(theta, keys, tw, th, ww, wh):
+    def surrogate(theta, keys, target):
         w, h, lp = jax.vmap(member, in_axes=(0, None))(keys, theta)
         n = w.shape[0]
         bw = (jnp.sum(w) - w) / (n - 1)
         bh = (jnp.sum(h) - h) / (n - 1)
-        sw = jax.lax.stop_gradient(w - bw) * lp  # per-member score terms
-        sh = jax.lax.stop_gradient(h - bh) * lp
-        W, H = jnp.mean(w), jnp.mean(h)
-        dl_dw = 2 * ww * (W - tw) / tw**2
-        dl_dh = 2 * wh * (H - th) / th**2
-        per_member = dl_dw * sw + dl_dh * sh
-        return jnp.mean(per_member), (W, H, w, h)
+        # Score terms mean((w - b) log pi): their value is dropped (it is exactly 0 below), their gradient is
+        # the estimate of dE[w]/dtheta.  The loss of the ensemble-mean crest, with W = E[w] carrying that
+        # gradient, is then differentiated by jax.grad: dL/dtheta = dL/dW dW/dtheta + dL/dH dH/dtheta.
+        sw = jnp.mean(jax.lax.stop_gradient(w - bw) * lp)
+        sh = jnp.mean(jax.lax.stop_gradient(h - bh) * lp)
+        W = jnp.mean(w) + (sw - jax.lax.stop_gradient(sw))
+        H = jnp.mean(h) + (sh - jax.lax.stop_gradient(sh))
+        return loss(W, H, target), (jnp.mean(w), jnp.mean(h))
 
-    def value_and_grads(theta, keys, tw, th, ww, wh):
-        # Gradient of the mean surrogate.
-        (_, aux), g = jax.value_and_grad(surrogate, has_aux=True)(theta, keys, tw, th, ww, wh)
+    def value_and_grads(theta, keys, target):
+        (_, aux), g = jax.value_and_grad(surrogate, has_aux=True)(theta, keys, target)
         return g, aux
 
     return jax.jit(value_and_grads)
@@ -119,9 +97,6 @@ def score_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=25
     p = resolve_params(scene, stochastic_rule_for(scene), params, 1)
     theta = {k: v[0] for k, v in p.items()}
     keys = ensemble_keys(seed, seeds)
-    g, (W, H, _, _) = _estimator(scene, int(steps))(
-        theta, keys, target.width_mm, target.height_mm, target.width_weight, target.height_weight)
+    g, (W, H) = _estimator(scene, int(steps))(theta, keys, target)
     W, H = float(W), float(H)
-    loss = target.width_weight * ((W - target.width_mm) / target.width_mm) ** 2 \
-        + target.height_weight * ((H - target.height_mm) / target.height_mm) ** 2
-    return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss}
+    return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss(W, H, target)}

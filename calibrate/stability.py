@@ -7,14 +7,25 @@ runs each as a test.
 """
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from calibrate.exact import small_scene as _small  # scenes hash by value: every call shares the compilations
+from calibrate.fit import reachability_warning, relaxed_fit, validate
+from calibrate.relaxed import relaxed_gradient
+from calibrate.targets import EXPERIMENT, Target
+from jaxca import metrics, scenes, simulate
+from jaxca.engine import ensemble_keys, resolve_params
+from jaxca.forces import force_pass
+from jaxca.paper import MEASURED_MU
+from jaxca.relax import soft_crest_mm
+from jaxca.relax_friction import relaxed_friction_run
+from jaxca.rules import FRICTION, MOORE
+from jaxca.rules.friction import STOCHASTIC_FRICTION
 
 
 def _relaxed_case(tau, steps):
-    from calibrate.relaxed import relaxed_gradient
-
     r = relaxed_gradient(_small(), {"tau": tau}, steps=steps)
     finite = np.isfinite(list(r["grad"].values())).all() and np.isfinite(r["loss"])
     mass_ok = abs(r["mass"] - _small().init.sum()) < 1e-3
@@ -32,18 +43,12 @@ def case_tau_soft(quick):
 
 def case_mu_zero(quick):
     """Frictionless: the pile spreads until the domain guard flags it."""
-    from jaxca import simulate
-    from jaxca.rules import FRICTION
-
     r = simulate(_small(), FRICTION, seeds=4, params={"mu_grain": 0.0, "mu_floor": 0.0}, max_steps=3000)
     ok = bool(r.mass_conserved and r.edge_hit.all())
     return ok, f"edge_hit in {int(r.edge_hit.sum())}/4 runs, mass conserved {r.mass_conserved}, {r.steps} steps"
 
 
 def case_mu_tiny(quick):
-    from jaxca import metrics, simulate
-    from jaxca.rules import FRICTION
-
     r = simulate(_small(), FRICTION, seeds=4, params={"mu_grain": 1e-6, "mu_floor": 1e-6}, max_steps=3000)
     w = metrics.crest(r.occ)["width_mm"]["mean"]
     return bool(r.mass_conserved and np.isfinite(w)), f"width {w:.1f} mm, edge_hit {int(r.edge_hit.sum())}/4"
@@ -51,10 +56,6 @@ def case_mu_tiny(quick):
 
 def case_mu_huge(quick):
     """mu = 1e6: bit-identical to the Moore rule on the same keys."""
-    from jaxca import simulate
-    from jaxca.engine import ensemble_keys
-    from jaxca.rules import FRICTION, MOORE
-
     keys = ensemble_keys(3, 8)
     a = simulate(_small(), FRICTION, keys=keys, params={"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6})
     b = simulate(_small(), MOORE, keys=keys)
@@ -64,11 +65,6 @@ def case_mu_huge(quick):
 
 def case_deep_pile(quick):
     """A column 200 cells high: loads in the hundreds; float32 force pass against float64."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxca.forces import force_pass
-
     nz = 210
     occ = np.zeros((nz, 40), bool)
     for x in range(40):  # a 200-high tower on a wide base, with 45-degree flanks
@@ -86,13 +82,6 @@ def case_deep_pile(quick):
 
 def case_long_run(quick):
     """A long horizon through the gradient, checkpointed: finite, with the compiled memory."""
-    import jax
-
-    from jaxca.engine import resolve_params
-    from jaxca.relax import soft_crest_mm
-    from jaxca.relax_friction import relaxed_friction_run
-    from jaxca.rules.friction import STOCHASTIC_FRICTION
-
     T = 500 if quick else 5000
     p = resolve_params(_small(), STOCHASTIC_FRICTION, {"tau": 0.5}, 1)
     th = {k: v[0] for k, v in p.items()}
@@ -108,9 +97,6 @@ def case_degenerate(quick):
     """Empty grid, one grain, a full domain, grains touching every boundary: run, keep mass, settle.
 
     Quick mode runs the friction rule only (its gravity part is the Moore rule)."""
-    from jaxca import scenes, simulate
-    from jaxca.rules import FRICTION, MOORE
-
     shape = (6, 9)
     touching = np.zeros(shape, bool)
     touching[0, :] = touching[:, 0] = touching[:, -1] = touching[-1, 4] = True
@@ -129,17 +115,13 @@ def case_degenerate(quick):
 
 def case_stiff_region(quick):
     """Fits started on either side of the steep width-vs-mu_floor flank stay bounded and do not diverge."""
-    from calibrate.fit import relaxed_fit, validate
-    from calibrate.targets import Target
-    from jaxca.paper import MEASURED_MU
-
     target = Target(110.0, 30.0, 1.0, 0.0)
     rows = []
     ok = True
     for start in (0.12, 0.5):
         r = relaxed_fit(target, names=("mu_floor",), start={"mu_floor": start}, iters=6 if quick else 10,
                         check_seeds=16, steps=60, validate_seeds=16, scene=_small(), progress=False, lr=0.2)
-        traj = [row[0] for row in r.trajectory]
+        traj = [row.mu["mu_floor"] for row in r.trajectory]
         _, start_loss = validate(dict(MEASURED_MU, mu_floor=start), target, 16, 0, _small())  # same fresh seeds
         finite = bool(np.isfinite(traj).all() and np.isfinite(r.loss))
         ok &= finite and r.loss <= start_loss + 1e-9
@@ -149,11 +131,10 @@ def case_stiff_region(quick):
 
 
 def case_bad_inputs(quick):
-    """NaN, negative values, zero seeds, mismatched shapes, unreachable targets: clear errors or a warning."""
-    from calibrate.cli import main as cal_main
-    from jaxca import simulate
-    from jaxca.rules import FRICTION
+    """NaN, negative values, zero seeds, mismatched shapes, unreachable targets: clear errors or a warning.
 
+    At the simulator and at the fits (the functions the command line calls, so the check does not depend on
+    the entry point)."""
     bad = []
     calls = [
         (lambda: simulate(_small(), FRICTION, seeds=1, params={"mu_floor": float("nan")}), "mu_floor"),
@@ -169,18 +150,22 @@ def case_bad_inputs(quick):
         except ValueError as e:
             if word not in str(e):
                 bad.append(f"unclear error for {word}: {e}")
-    import contextlib
-    import io
 
-    for argv in (["--seeds", "0"], ["--target-height-mm", "nan"], ["--start-mu-floor", "-1"]):
-        err = io.StringIO()
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-            rc = cal_main(["fit", "--quiet", "--iters", "1", "--seeds", "2", "--validate-seeds", "2", *argv])
-        if rc != 2 or len(err.getvalue().strip().splitlines()) != 1:
-            bad.append(f"fit {argv}: rc {rc}")
-    from calibrate.fit import reachability_warning
-    from calibrate.targets import Target
-
+    # The fit's own checks, as the command line meets them (its flags map to these arguments): clear one-line
+    # errors before anything runs.
+    fits = [
+        (lambda: relaxed_fit(iters=1, check_seeds=0, validate_seeds=2, scene=_small(), progress=False), "seeds"),
+        (lambda: relaxed_fit(Target(EXPERIMENT.width_mm, float("nan")), iters=1, scene=_small(), progress=False),
+         "height_mm"),
+        (lambda: relaxed_fit(start={"mu_floor": -1.0}, iters=1, scene=_small(), progress=False), "mu_floor"),
+    ]
+    for fn, word in fits:
+        try:
+            fn()
+            bad.append(f"fit: no error for {word}")
+        except ValueError as e:
+            if word not in str(e) or len(str(e).strip().splitlines()) != 1:
+                bad.append(f"fit: unclear error for {word}: {e}")
     w = reachability_warning(Target(155.0, 100.0), _small())
     if not w or "higher" not in w:
         bad.append("no warning for a crest higher than the column")

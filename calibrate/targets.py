@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+
+import jax
 
 from jaxca.paper import CREST_MM
 
@@ -26,6 +28,19 @@ class Target:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
 
+
+def _unflatten(_, leaves):
+    """A Target of (possibly traced) leaves: no validation, which ran when the concrete one was made."""
+    t = object.__new__(Target)
+    for f, v in zip(fields(Target), leaves):
+        object.__setattr__(t, f.name, v)
+    return t
+
+
+# A pytree: a jitted estimator takes the target as a traced argument (a new target never recompiles) and
+# calibrate.loss.loss reads the same four fields from it, concrete or traced.
+jax.tree_util.register_pytree_node(Target, lambda t: (tuple(getattr(t, f.name) for f in fields(Target)), None),
+                                   _unflatten)
 
 EXPERIMENT = Target(*CREST_MM)
 """Table 3: mean of five pipe lifts, 155 mm wide and 30 mm high."""

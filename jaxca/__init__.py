@@ -5,13 +5,14 @@ Modules follow the paper ("Analysis of granular flow by cellular automata"):
 * :mod:`jaxca.lattice` -- cells of 3.5 mm, units, neighbour reads;
 * :mod:`jaxca.rules` -- Table 1 (von Neumann), Table 2 (Moore), Section 4 (friction), and
   both on a cubic lattice (``MOORE3D``, ``FRICTION3D``);
-* :mod:`jaxca.forces` -- the force pass: loads N, pushes H, F = mu N (Section 4);
-* :mod:`jaxca.forces3d` -- the same on a cubic lattice, H a 2-vector;
+* :mod:`jaxca.forces` -- the force pass: loads N, pushes H, F = mu N (Section 4), written once
+  over the horizontal axes (2D, and the cubic lattice with H a 2-vector);
 * :mod:`jaxca.tilt` -- the tilt test of the friction measurement (Section 3.2);
 * :mod:`jaxca.sweeps` -- crest against a traced parameter;
-* :mod:`jaxca.engine` -- the synchronous propose / accept / commit update,
-  ``simulate`` (ensembles, sharded over devices);
-* :mod:`jaxca.packed` -- the bit-sliced backend: 32 ensemble members per word;
+* :mod:`jaxca.engine` -- the synchronous propose / accept / commit update
+  (``engine.step``), running to rest (``engine.settle``), ``simulate``
+  (ensembles, sharded over devices: ``engine.devices``) and the bit-sliced
+  backend, 32 ensemble members per word (``engine.packed``);
 * :mod:`jaxca.scenes` -- the pipe-lift cylinder (Fig. 9) and the hourglass
   (Figs. 2, 3);
 * :mod:`jaxca.metrics` -- crest width, height and profile (Table 5);

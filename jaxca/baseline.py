@@ -2,8 +2,8 @@
 
 What a careful NumPy user would write without jaxca: bool arrays
 ``(B, nz, nx)``, one vectorised expression per rule row, all members of an
-ensemble in one array (batched NumPy ran at 79 M cell updates/s on this
-machine in FINDINGS.md section 2, twelve times a loop over seeds).
+ensemble in one array (docs/performance.md compares it with a loop over
+seeds and with jaxca).
 :mod:`jaxca.bench` times jaxca against these, in the same run.
 
 They are also independent implementations for the tests:
@@ -16,8 +16,8 @@ They are also independent implementations for the tests:
   random bit planes as the dense engine, so it must equal
   ``make_step(scene, FRICTION)`` bit for bit;
 * :func:`moore3d_step` and :func:`friction3d_step` are the 3D Moore and
-  friction rules (:mod:`jaxca.rules.moore3d`, :mod:`jaxca.rules.friction3d`,
-  :mod:`jaxca.forces3d`) on bool ``(B, nz, nx, ny)``: the 2D helpers run
+  friction rules (:mod:`jaxca.rules.moore3d`, :mod:`jaxca.rules.friction`,
+  :mod:`jaxca.forces`) on bool ``(B, nz, nx, ny)``: the 2D helpers run
   unchanged on every x-line and y-line of a layer (reshaped into rows; the
   carries' input D - mu N is rounded once, as XLA's fused multiply-add
   rounds it, see :func:`_fms`), so
@@ -492,10 +492,11 @@ def _along(fn, a, axis, reverse, member):
 def _fms(d, mu, n):
     """``d - mu * n`` in float32 with one rounding, as a fused multiply-add computes it.
 
-    XLA's CPU backend contracts the multiply and the subtraction of the 3D
-    force pass's Lindley input ``D - mu N`` into one FMA (its 2D pass it
-    leaves as two roundings), so the carries differ in the last bit
-    otherwise.  ``mu N`` of two float32 is exact in float64, so one float64
+    The JAX force pass rounds the cubic lattice's Lindley input ``D - mu N``
+    once (XLA's CPU backend contracts the multiply and the subtraction into
+    one FMA) and the 2D one twice, on purpose (:mod:`jaxca.forces`,
+    "Rounding of D - mu N"; docs/friction-model.md section 10), so the
+    carries differ in the last bit otherwise.  ``mu N`` of two float32 is exact in float64, so one float64
     subtraction and a cast give the fused result (up to a double rounding,
     which needs the exact result within 2**-53 of a float32 midpoint).
     XLA also contracts ``P(b) - CARRY_TOL (1 + N)`` of the body test when
@@ -508,7 +509,7 @@ def _fms(d, mu, n):
 
 
 def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
-    """Loads, pushes and carries of B cubic lattices, level floor (see :func:`jaxca.forces3d.force_pass3d`).
+    """Loads, pushes and carries of B cubic lattices, level floor (see :func:`jaxca.forces.force_pass`).
 
     Returns a dict of float32 ``(B, nz, nx, ny)`` arrays ``load``, ``resist``,
     ``contact_mu``, ``held`` (load held by wall friction), ``push``
@@ -607,7 +608,7 @@ def _trains3d(f, blocked, axis):
 
 
 def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, counts=None):
-    """One step of the 3D friction rule (:mod:`jaxca.rules.friction3d`) for B members, level floor, no glued cells.
+    """One step of the 3D friction rule (:data:`jaxca.rules.friction.FRICTION3D`), B members, level floor, no glue.
 
     Args:
       occ: bool ``(B, nz, nx, ny)``; solid: bool ``(nz, nx, ny)`` or ``None``.
@@ -666,7 +667,7 @@ def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, count
 
 
 def _carry_stacks3d(occ, solid, accepted, goes, contact_mu, mu_grain):
-    """Grains resting on a sliding grain slide with it (see :func:`jaxca.rules.friction3d._carry_stacks3d`).
+    """Grains resting on a sliding grain slide with it (see :func:`jaxca.rules.friction._carry_stacks`).
 
     Bottom-up over layers; in each layer the 2D :func:`_run_claims` along the
     lines of each of the four directions (flipped for -x, -y), and a free

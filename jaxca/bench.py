@@ -41,9 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca import baseline, engine, packed, scenes
-from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
+from jaxca import baseline, engine, metrics, scenes
+from jaxca.engine import packed
 from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.relax import soft_crest_mm
+from jaxca.relax_friction import relaxed_friction_run
+from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
             seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16), friction3d_steps=8, repeat=3,
@@ -92,7 +95,7 @@ def _case(name, rule, backend, n, steps, wall, base_wall, scene, **extra):
 
 def _dense_runner_call(scene, rule, n, steps, params=None, seed=0):
     """A closure running ``steps`` steps of a dense ensemble (no early stop unless settled)."""
-    run = engine._runner(scene, rule)
+    run = engine.dense_runner(scene, rule)
     keys = engine.ensemble_keys(seed, n)
     p = engine.resolve_params(scene, rule, params, n)
     occ = jnp.asarray(_init(scene, n))
@@ -164,19 +167,15 @@ def _line(c):
 
 def relaxed_case(cfg, say=print):
     """Relaxed friction model on the cylinder: forward and gradient cost per step."""
-    from jaxca.relax import soft_crest_mm
-    from jaxca.relax_friction import relaxed_friction_run
-
     scene = cylinder_scene()
     steps = cfg["relaxed_steps"]
     theta = {**{k: jnp.float32(v) for k, v in MEASURED_MU.items()}, "tau": jnp.float32(0.5)}
 
-    def loss(th):
-        w, h = soft_crest_mm(relaxed_friction_run(scene, th, steps))
-        return ((w - CREST_MM[0]) / CREST_MM[0]) ** 2 + ((h - CREST_MM[1]) / CREST_MM[1]) ** 2
+    def crest_loss(th):
+        return metrics.crest_loss(*soft_crest_mm(relaxed_friction_run(scene, th, steps)), CREST_MM)
 
-    fwd = jax.jit(loss)
-    grad = jax.jit(jax.value_and_grad(loss))
+    fwd = jax.jit(crest_loss)
+    grad = jax.jit(jax.value_and_grad(crest_loss))
     _, t_fwd = timed(lambda: fwd(theta), cfg["repeat"])
     _, t_grad = timed(lambda: grad(theta), cfg["repeat"])
     out = {"name": "relaxed/cylinder", "steps": steps, "forward_s": t_fwd, "gradient_s": t_grad,
@@ -252,7 +251,7 @@ def memory_case(cfg, say=print):
         else:
             args = (jnp.zeros((n, *scene.shape), bool), engine.ensemble_keys(0, n),
                     engine.resolve_params(scene, rule, None, n), *engine.start_carry(n), jnp.int32(1))
-            run = engine._runner(scene, rule)
+            run = engine.dense_runner(scene, rule)
         m = run.lower(*args).compile().memory_analysis()
         total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
         rows.append({"rule": rule.name, "backend": backend, "seeds": n, "bytes": int(total),

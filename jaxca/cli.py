@@ -251,8 +251,6 @@ def run_tilt(args) -> dict:
 
 
 def _check_plot_path(path):
-    import os
-
     if path:
         folder = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(folder):
@@ -322,8 +320,8 @@ def _text(out: dict) -> str:
         onset = "none below 80 deg" if out["onset_angle_deg"] is None else f"{out['onset_angle_deg']:.2f} deg"
         return (f"tilt test ({out['substrate']}, {out['layers']} layer(s)): onset of sliding {onset},"
                 f" atan(mu = {out['mu']:g}) = {out['atan_mu_deg']:.2f} deg (grid {out['resolution_deg']} deg)")
-    w, h = out.get("width_mm") or out["diameter_mm"], out["height_mm"]
-    size = "crest width " if "width_mm" in out else "diameter    "
+    w, h = out["width_mm"], out["height_mm"]
+    size = "diameter    " if len(out["shape_cells"]) == 3 else "crest width "
     lines = [
         f"{out['scene']} / {out['rule']}: {out['seeds']} seeds, {out['grains']} grains, lattice {out['shape_cells']}",
         f"  {size} {w['mean']:7.2f} mm  (std {w['std']:.2f}, sem {w['sem']:.2f})"

@@ -93,9 +93,10 @@ def scan_x(fn, init, xs, reverse=False):
     """``lax.scan`` of ``fn`` along the last axis of every array in ``xs`` (a sequential walk over x).
 
     ``fn(carry, x) -> (carry, y)`` sees one column (``(...,)`` slices) at a
-    time; the ``y`` are stacked back along the last axis.  On this CPU a
-    sequential walk over a 105-cell row is faster than an associative
-    (log-depth) scan, and it adds in the same order as a plain loop.
+    time; the ``y`` are stacked back along the last axis.  A sequential
+    walk rather than an associative (log-depth) scan: it adds in the same
+    order as a plain loop, and why it was kept is measured in
+    ``docs/performance.md``.
     """
     xs = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), xs)
     _, ys = jax.lax.scan(fn, init, xs, reverse=reverse)

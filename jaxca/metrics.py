@@ -11,36 +11,139 @@ batch axes allowed), axis ``-2`` counting rows up from the floor:
   (row 0): ``x_max - x_min + 1`` over occupied floor cells, times 3.5 mm;
   0 when nothing touches the floor.  Gaps inside the footprint count as width.
 
+A 3D heap ``(..., nz, nx, ny)`` has the same two numbers: its width is the
+footprint's extent averaged over :data:`DIRECTIONS` directions (the deposit
+diameter, :func:`diameters_cells`), its height the tallest column.
+
+:func:`crest_cells` is the one crest computation: 2D or 3D, hard or soft,
+on numpy arrays (numpy out, as before) or on jax arrays and tracers (jnp
+out, so it runs inside a jitted or vmapped estimator).  :func:`crest` and
+:func:`crest3d` give its ensemble statistics under the same keys
+(``width_mm``, ``height_mm``); the exact searches (:mod:`jaxca.sweeps`), the
+score-function estimator and the relaxed twin's soft crest all call it.
+
 Ensemble statistics are mean, standard deviation (ddof = 1) and standard
 error of the mean ``std / sqrt(B)``.
 """
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxca.lattice import CELL_MM
 
+HEIGHT_SHARPNESS = 20.0
+"""beta of the soft crest's column maximum, per cell (:func:`crest_cells` with ``soft=True``)."""
+
+
+def _xp(a):
+    """jax.numpy for jax arrays and tracers, numpy for anything else."""
+    return jnp if isinstance(a, jax.Array) else np
+
+
+def _as_bool(occ):
+    return occ.astype(bool) if isinstance(occ, jax.Array) else np.asarray(occ, bool)
+
+
+def _top(occ, dim: int):
+    """Height (cells) of the top grain of every column: ``(..., nx)`` (2D) or ``(..., nx, ny)`` (3D)."""
+    xp = _xp(occ)
+    z = xp.arange(1, occ.shape[-dim] + 1).reshape((-1,) + (1,) * (dim - 1))
+    return xp.max(xp.where(occ, z, 0), axis=-dim)
+
+
+def _extent(foot):
+    """Extent (cells) of the occupied cells of a 2D footprint row ``(..., nx)``, 0 when empty."""
+    xp = _xp(foot)
+    nx = foot.shape[-1]
+    idx = xp.arange(nx)
+    lo = xp.min(xp.where(foot, idx, nx), axis=-1)
+    hi = xp.max(xp.where(foot, idx, -1), axis=-1)
+    return xp.where(hi >= lo, hi - lo + 1, 0)
+
+
+def crest_cells(occ, dim: int | None = None, *, soft: bool = False, beta: float = HEIGHT_SHARPNESS):
+    """``(width, height)`` of the crest, in cells, over leading batch axes.
+
+    Args:
+      occ: ``(..., nz, nx)`` (2D) or ``(..., nz, nx, ny)`` (3D); numpy in,
+        numpy out, jax in (traced or not), jnp out.
+      dim: 2 or 3; ``None`` takes ``occ.ndim`` (one lattice, no batch axes).
+      soft: the relaxed twin's variant, for occupancy probabilities ``p``
+        in [0, 1] (2D only, as the twin).  The same two reductions of the
+        floor row and of the column profile, each replaced by its smooth
+        counterpart:
+
+        * width: the footprint's expected *count* ``sum_x p[0, x]``
+          instead of its extent (equal when the footprint has no gaps, as
+          in every settled pile);
+        * height: a softmax-weighted maximum (sharpness ``beta`` per cell)
+          of the expected column *counts* ``sum_z p[z, x]`` instead of the
+          maximum of the top-grain heights (equal on columns without holes,
+          to below ``nx exp(-beta)`` cells on integer heights).
+
+        So on binary settled piles the soft crest is the hard one; on
+        probabilities it is differentiable (the hard one has no gradient).
+    """
+    dim = np.ndim(occ) if dim is None else dim
+    if dim not in (2, 3):
+        raise ValueError(f"a crest is of a 2D or 3D lattice, got dim={dim} for shape {np.shape(occ)}")
+    if soft and dim != 2:
+        raise ValueError("the soft crest is 2D only (as the relaxed twin)")
+    occ = jnp.asarray(occ) if soft else _as_bool(occ)
+    xp = _xp(occ)
+    foot = occ[(Ellipsis, 0) + (slice(None),) * (dim - 1)]  # the floor layer
+    if soft:
+        width = xp.sum(foot, axis=-1)
+        cols = xp.sum(occ, axis=-2)
+        height = xp.sum(jax.nn.softmax(beta * cols, axis=-1) * cols, axis=-1)
+    else:
+        width = _extent(foot) if dim == 2 else footprint_extent(foot, xp=xp).mean(axis=-1)
+        height = xp.max(_top(occ, dim), axis=tuple(range(-(dim - 1), 0)))
+    return width, height
+
+
+def crest_mm(occ, dim: int | None = None, *, soft: bool = False, beta: float = HEIGHT_SHARPNESS):
+    """:func:`crest_cells` in mm."""
+    w, h = crest_cells(occ, dim, soft=soft, beta=beta)
+    return w * CELL_MM, h * CELL_MM
+
+
+def crest_loss(width_mm, height_mm, target_mm, weights=(1.0, 1.0)):
+    """The crest loss, written once: weighted squared relative errors against a target crest.
+
+    ::
+
+        L(W, H) = w_W ((W - W*) / W*)^2 + w_H ((H - H*) / H*)^2
+
+    ``width_mm, height_mm``: the crest (mm; scalars or arrays);
+    ``target_mm = (W*, H*)``, ``weights = (w_W, w_H)``.  Arithmetic only:
+    on jax arrays and tracers it is a jnp expression (differentiate it with
+    ``jax.grad`` / ``jax.vjp``; the target may be traced too), on numpy
+    arrays and Python floats it stays numpy (float64, elementwise).
+    :func:`calibrate.loss.loss` reads the target and weights from a
+    :class:`calibrate.targets.Target`; the bench reads the measured crest
+    (:data:`jaxca.paper.CREST_MM`).
+    """
+    ew = (width_mm - target_mm[0]) / target_mm[0]
+    eh = (height_mm - target_mm[1]) / target_mm[1]
+    return weights[0] * ew**2 + weights[1] * eh**2
+
 
 def column_heights(occ) -> np.ndarray:
     """Profile: height (cells) of the top grain of every column, ``(..., nx)``."""
-    occ = np.asarray(occ, bool)
-    z = np.arange(1, occ.shape[-2] + 1).reshape(-1, 1)
-    return np.max(np.where(occ, z, 0), axis=-2)
+    return _top(_as_bool(occ), 2)
 
 
 def crest_height_cells(occ) -> np.ndarray:
-    """Tallest column, in cells, ``(...)``."""
-    return column_heights(occ).max(axis=-1)
+    """Tallest column, in cells, ``(...)`` (the height of :func:`crest_cells`)."""
+    return crest_cells(occ, 2)[1]
 
 
 def crest_width_cells(occ) -> np.ndarray:
-    """Extent of the floor footprint (row 0), in cells, ``(...)``."""
-    foot = np.asarray(occ, bool)[..., 0, :]
-    nx = foot.shape[-1]
-    idx = np.arange(nx)
-    lo = np.min(np.where(foot, idx, nx), axis=-1)
-    hi = np.max(np.where(foot, idx, -1), axis=-1)
-    return np.where(hi >= lo, hi - lo + 1, 0)
+    """Extent of the floor footprint (row 0), in cells, ``(...)`` (the width of :func:`crest_cells`)."""
+    return crest_cells(occ, 2)[0]
 
 
 def crop(occ, region):
@@ -71,10 +174,8 @@ def crest(occ, region=None) -> dict:
         occ = crop(occ, region)
     if occ.ndim == 2:
         occ = occ[None]
-    return {
-        "width_mm": summary(crest_width_cells(occ) * CELL_MM),
-        "height_mm": summary(crest_height_cells(occ) * CELL_MM),
-    }
+    w, h = crest_mm(occ, 2)
+    return {"width_mm": summary(w), "height_mm": summary(h)}
 
 
 def relief_cells(occ) -> np.ndarray:
@@ -121,9 +222,7 @@ DIRECTIONS = 8
 
 def column_heights3d(occ) -> np.ndarray:
     """Height (cells) of the top grain of every column of a 3D lattice, ``(..., nx, ny)``."""
-    occ = np.asarray(occ, bool)
-    z = np.arange(1, occ.shape[-3] + 1).reshape(-1, 1, 1)
-    return np.max(np.where(occ, z, 0), axis=-3)
+    return _top(_as_bool(occ), 3)
 
 
 def diameters_cells(occ, directions: int = DIRECTIONS) -> np.ndarray:
@@ -155,22 +254,26 @@ def footprint_extent(foot, directions: int = DIRECTIONS, xp=np):
 def crest3d(occ) -> dict:
     """Crest of one 3D heap or an ensemble ``(B, nz, nx, ny)``, in mm.
 
-    Returns ``{"diameter_mm", "anisotropy", "height_mm"}``, each a
-    :func:`summary` over members.  ``diameter_mm`` is the mean footprint
-    extent over :data:`DIRECTIONS` directions (:func:`diameters_cells`);
-    ``anisotropy`` is (largest - smallest extent) / mean, near 0 for a
-    digitised disc and 0.33 for a square; ``height_mm`` is the tallest column.
+    Returns ``{"width_mm", "height_mm", "anisotropy", "diameter_mm"}``, each
+    a :func:`summary` over members.  ``width_mm`` (the key of the 2D
+    :func:`crest`) is the mean footprint extent over :data:`DIRECTIONS`
+    directions (:func:`diameters_cells`), the deposit diameter;
+    ``diameter_mm`` is the same number, kept for the 3D records written with
+    that name; ``anisotropy`` is (largest - smallest extent) / mean, near 0
+    for a digitised disc and 0.33 for a square; ``height_mm`` is the tallest
+    column.
     """
     occ = np.asarray(occ, bool)
     if occ.ndim not in (3, 4):
         raise ValueError(f"crest3d needs a 3D lattice (nz, nx, ny) or an ensemble (B, nz, nx, ny), got {occ.shape}")
     if occ.ndim == 3:
         occ = occ[None]
+    w, h = crest_mm(occ, 3)
     d = diameters_cells(occ)
     mean = d.mean(axis=-1)
     aniso = (d.max(axis=-1) - d.min(axis=-1)) / np.where(mean > 0, mean, 1.0)
-    return {"diameter_mm": summary(mean * CELL_MM), "anisotropy": summary(aniso),
-            "height_mm": summary(column_heights3d(occ).max(axis=(-2, -1)) * CELL_MM)}
+    width = summary(w)
+    return {"width_mm": width, "height_mm": summary(h), "anisotropy": summary(aniso), "diameter_mm": width}
 
 
 def radial_profile_mm(occ, centre=None, bin_cells: float = 1.0):

@@ -2,15 +2,15 @@
 
 Written cell by cell with Python loops and ``if`` statements that follow the
 rows of Tables 1 and 2 literally, independent of the vectorised JAX code.
-It consumes the same random bits (drawn with :func:`jaxca.engine.step_bits`
-and cut with the same :func:`jaxca.engine.bit_layout`), so the JAX engine
+It consumes the same random bits (drawn with :func:`jaxca.engine.step.step_bits`
+and cut with the same :func:`jaxca.engine.step.bit_layout`), so the JAX engine
 must match it bit for bit.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from jaxca import engine
+from jaxca.engine.step import bit_layout, step_bits
 from jaxca.scenes import Scene
 
 # Move tables, written out again on purpose (not imported from the rules).
@@ -66,7 +66,7 @@ def _field(bits, spec, z, x):
 def reference_step(rule: str, occ: np.ndarray, solid: np.ndarray, bits: np.ndarray) -> np.ndarray:
     """One synchronous step on a 2D lattice with the given random bits."""
     moves, ranks = MOVES[rule], RANKS[rule]
-    _, coin_spec, prio_spec = engine.bit_layout(1, ranks)
+    _, coin_spec, prio_spec = bit_layout(1, ranks)
     nz, nx = occ.shape
     choice = np.zeros((nz, nx), int)
     for z in range(nz):
@@ -95,12 +95,12 @@ def reference_run(scene: Scene, rule: str, key, steps: int, params=None, init=No
     """Run ``steps`` steps of one member with PRNG ``key``; returns final grains."""
     occ = np.array(scene.init if init is None else init, bool)
     params = dict(scene.default_params(), **(params or {}))
-    planes, _, _ = engine.bit_layout(1, RANKS[rule])
+    planes, _, _ = bit_layout(1, RANKS[rule])
     rows = np.arange(scene.shape[0])[:, None]
     for t in range(steps):
         solid = scene.solid.copy()
         if scene.pipe is not None:
             solid |= scene.pipe & (rows >= np.float32(params["lift_speed"]) * np.float32(t))
-        bits = np.asarray(engine.step_bits(key, t, scene.shape, planes))
+        bits = np.asarray(step_bits(key, t, scene.shape, planes))
         occ = reference_step(rule, occ, solid, bits)
     return occ

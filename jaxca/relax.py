@@ -35,7 +35,9 @@ On binary ``p`` the formulas reduce to the exact rule's deterministic
 moves; where the exact rule would toss a coin they give both outcomes
 weight 1/2 (the expectation).
 
-Soft crest metrics (equal to the exact ones on binary, settled states):
+Soft crest metrics (equal to the exact ones on binary, settled states) are
+the crest metric of :func:`jaxca.metrics.crest_cells` in its documented
+soft variant (``soft=True``), the functions below its names here:
 
 * width = expected footprint count ``sum_x p[0, x]`` (equals the exact
   width when the floor footprint has no gaps, as in every settled pile);
@@ -48,10 +50,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxca.lattice import CELL_MM, neighbour
-
-HEIGHT_SHARPNESS = 20.0
-"""beta of the soft column maximum, per cell."""
+from jaxca.lattice import neighbour
+from jaxca.metrics import HEIGHT_SHARPNESS, crest_cells, crest_mm
 
 
 def moore_flux(p, solid=None):
@@ -107,17 +107,15 @@ def relaxed_run(p0, steps: int, solid=None, checkpoint: bool = True):
 
 
 def soft_width_cells(p):
-    """Expected footprint count ``sum_x p[..., 0, x]`` (cells)."""
-    return jnp.sum(p[..., 0, :], axis=-1)
+    """Expected footprint count ``sum_x p[..., 0, x]`` (cells): the soft crest's width."""
+    return crest_cells(p, 2, soft=True)[0]
 
 
 def soft_height_cells(p, beta: float = HEIGHT_SHARPNESS):
-    """Softmax-weighted maximum of the expected column counts (cells)."""
-    h = jnp.sum(p, axis=-2)
-    w = jax.nn.softmax(beta * h, axis=-1)
-    return jnp.sum(w * h, axis=-1)
+    """Softmax-weighted maximum of the expected column counts (cells): the soft crest's height."""
+    return crest_cells(p, 2, soft=True, beta=beta)[1]
 
 
 def soft_crest_mm(p, beta: float = HEIGHT_SHARPNESS):
-    """``(width_mm, height_mm)`` of a relaxed state."""
-    return soft_width_cells(p) * CELL_MM, soft_height_cells(p, beta) * CELL_MM
+    """``(width_mm, height_mm)`` of a relaxed state: :func:`jaxca.metrics.crest_mm` with ``soft=True``."""
+    return crest_mm(p, 2, soft=True, beta=beta)

@@ -15,8 +15,9 @@ ties).  ``docs/relaxation.md`` derives each line; in order:
 
 1. **Gravity** -- :func:`jaxca.relax.moore_flux` (Table 2 as expected
    fluxes, acceptance shares of the exact priority).
-2. **Soft force pass** (:func:`soft_forces`) -- :func:`jaxca.forces.force_pass`
-   with the boolean masks replaced by probabilities: with ``b`` the blocked
+2. **Soft force pass** (:func:`soft_forces`) -- the exact rule's force pass
+   (:func:`jaxca.forces.force_layers`, the same code) with the boolean masks
+   replaced by probabilities: with ``b`` the blocked
    probability, a grain is at rest with conditional probability
    ``rho = b_B b_DL b_DR`` and lies on B with ``b_B - rho``; loads, pushes
    and capacities are expectations (unconditional, so each carries the
@@ -60,7 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, _shift_x, _step_slope
+from jaxca.forces import PUSH_K, _shift_x, below, contact_mu, force_layers, step_slopes
 from jaxca.lattice import neighbour, scan_x
 from jaxca.relax import moore_flux
 from jaxca.rules.friction import CARRY_TOL
@@ -127,7 +128,7 @@ def _lindley(a, m):
     """c(x) = max(0, m(x) c(x-1) + a(x)) along the last axis (m >= 0), c(-1) = 0.
 
     On binary ``m`` (0 resets) it is the exact Lindley recursion of
-    :func:`jaxca.forces._lindley`.
+    :func:`jaxca.forces.lindley`.
     """
     return _lindley_scan(a, m)
 
@@ -155,6 +156,11 @@ _lindley.defvjp(_lindley_fwd, _lindley_bwd)
 def soft_forces(p, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
     """Expected loads and forces of a relaxed state (module docstring, part 2).
 
+    :func:`jaxca.forces.force_layers`, the exact rule's force pass, on
+    probability masks: the grain mask is ``p``, the blocked mask below is
+    ``b = min(p + solid, 1)``, and the carries are this module's Lindley
+    walk with pass-through factor :func:`_lindley`.
+
     Args:
       p: float ``(nz, nx)`` occupancy probabilities.
       solid: bool numpy ``(nz, nx)`` or ``None`` (static).
@@ -166,63 +172,22 @@ def soft_forces(p, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
     grain)), ``contact_mu``.  Units: grain weights.
     """
     nz, nx = p.shape
-    dtype = p.dtype
     has_solid = solid is not None and bool(np.any(solid))
     sol = np.zeros((nz, nx), bool) if not has_solid else np.asarray(solid, bool)
-    b = jnp.minimum(p + jnp.asarray(sol, dtype), 1.0)
-    below_b = jnp.concatenate([jnp.ones((1, nx), dtype), b[:-1]], axis=0)
-    below_solid = np.concatenate([np.ones((1, nx), bool), sol[:-1]], axis=0)
-    solid_r = np.concatenate([sol[:, 1:], np.zeros((nz, 1), bool)], axis=1)
-    solid_l = np.concatenate([np.zeros((nz, 1), bool), sol[:, :-1]], axis=1)
-    mu_cell = jnp.where(jnp.asarray(below_solid), mu_floor, mu_grain).astype(dtype)
-    xs = (p, below_b, jnp.asarray(below_solid), mu_cell, jnp.asarray(solid_r), jnp.asarray(solid_l))
-    xs = jax.tree.map(lambda a: a[::-1], xs)
-
-    def row(carry, x):
-        v_in, h_in = carry
-        pr, bb, bs, mu, s_r, s_l = x
-        rho = bb * _shift_x(bb, -1, 1.0) * _shift_x(bb, 1, 1.0)
-        lam = bb - rho
-        m = pr * rho
-        n = pr + v_in
-        d = rho * h_in
-        c = rho * mu * n
-        c_r = _lindley(d - c, m)
-        c_l = _lindley((-d - c)[::-1], m[::-1])[::-1]
-        in_r = m * _shift_x(c_r, -1, 0.0)
-        in_l = m * _shift_x(c_l, 1, 0.0)
-        shear = d + in_r - in_l - c_r + c_l
-        if has_solid:
-            e = jnp.where(s_r, c_r, 0.0) + jnp.where(s_l, c_l, 0.0)
-            n_down = n - jnp.minimum(mu_wall * e, n)
-        else:
-            n_down = n
-        v_b = (lam + rho / 2) * n_down
-        v_side = rho * n_down / 4
-        h_dl = -k * v_side + shear / 4
-        h_dr = k * v_side + shear / 4
-        v_at = v_b + _shift_x(v_side, 1, 0.0) + _shift_x(v_side, -1, 0.0)
-        h_at = shear / 2 + _shift_x(h_dl, 1, 0.0) + _shift_x(h_dr, -1, 0.0)
-        v_next = jnp.where(bs, 0.0, v_at)
-        h_next = jnp.where(bs, 0.0, h_at)
-        return (v_next, h_next), (n, d, c, c_r, c_l, m, rho)
-
-    init = (jnp.zeros((nx,), dtype), jnp.zeros((nx,), dtype))
-    _, outs = jax.lax.scan(row, init, xs)
-    n, d, c, c_r, c_l, m, rho = jax.tree.map(lambda a: a[::-1], outs)
-    return {"load": n, "push": d, "resist": c, "carry_right": c_r, "carry_left": c_l, "rest": m, "rho": rho,
-            "contact_mu": mu_cell}
+    below_b = below(jnp.minimum(p + jnp.asarray(sol, p.dtype), 1.0), 1.0)
+    below_solid = below(jnp.asarray(sol), True)
+    mu_cell = contact_mu(below_solid, mu_grain, mu_floor, p.dtype)
+    f = force_layers(p, below_b, mu_cell, ~below_solid, jnp.asarray(sol) if has_solid else None, mu_wall, k=k,
+                     lindley_fn=_lindley, fused=True)
+    return {"load": f.load, "push": f.push[0], "resist": f.resist, "carry_right": f.carry[0],
+            "carry_left": f.carry[1], "rest": f.at_rest, "rho": f.rho, "contact_mu": mu_cell}
 
 
 def _step_thrust_rounded(p, solid):
     """W tan(beta) of step-edge grains on the rounded state ``p > 1/2`` (not differentiated)."""
     occ = jax.lax.stop_gradient(p) > 0.5
-    nz, nx = p.shape
-    sol = jnp.zeros_like(occ) if solid is None else jnp.asarray(solid)
-    blocked = occ | sol
-    below_blocked = jnp.concatenate([jnp.ones((1, nx), bool), blocked[:-1]], axis=0)
-    below_grain = jnp.concatenate([jnp.zeros((1, nx), bool), occ[:-1]], axis=0)
-    return jax.vmap(_step_slope)(blocked, below_grain, below_blocked).astype(p.dtype)
+    blocked = occ if solid is None else occ | jnp.asarray(solid)
+    return step_slopes(blocked, below(occ, False), below(blocked, True))[0].astype(p.dtype)
 
 
 # ---------------------------------------------------------------- bodies

@@ -16,6 +16,9 @@ Scenes:
   at t = 0 (no solid cells at all, nothing about walls is compiled).  With
   ``lift_speed=v`` the pipe's two wall columns vanish from the bottom up at
   ``v`` rows per step: at step ``t`` wall cells in rows ``>= v t`` remain.
+  The scene owns this schedule: :meth:`Scene.solid_fn` (the solid cells at
+  step ``t``) and :meth:`Scene.schedule_done` (is the geometry final), which
+  both backends and the settle test use.
 * :func:`hourglass` -- Figs. 2 and 3: an upper box over a 45-degree funnel
   with a neck, emptying onto the floor of a closed lower chamber.
 """
@@ -24,8 +27,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional
 
+import jax.numpy as jnp
 import numpy as np
 
+from jaxca.lattice import row_index
 from jaxca.paper import PIPE_DIAMETER_MM
 
 
@@ -130,6 +135,37 @@ class Scene:
         if self.tilt:
             out["tilt_deg"] = 0.0
         return out
+
+    def solid_fn(self):
+        """``solid_at(t, params) -> bool array shape, or None``: the solid cells at step ``t``.
+
+        ``t`` is an int32 step, ``params["lift_speed"]`` rows per step.
+        ``None`` means the scene has no solid cells at all, so no solid term
+        is compiled.  Only scenes with a pipe compile a lift schedule: at
+        step ``t`` the pipe cells in rows ``>= lift_speed * t`` remain.
+        """
+        static = jnp.asarray(self.solid) if self.solid.any() else None
+        if self.pipe is None:
+            return lambda t, params: static
+        pipe = jnp.asarray(self.pipe)
+        rows = jnp.asarray(row_index(self.shape), jnp.float32)
+
+        def solid_at(t, params):
+            wall = pipe & (rows >= params["lift_speed"] * t.astype(jnp.float32))
+            return wall if static is None else static | wall
+
+        return solid_at
+
+    def schedule_done(self):
+        """``done(t, params) -> bool``: is the solid geometry final at step ``t``?  ``None`` without a pipe.
+
+        Final means :meth:`solid_fn` holds no pipe cell any more at step
+        ``t`` (``lift_speed * t >= pipe_top``, in float32 as the lift).
+        """
+        if self.pipe is None:
+            return None
+        top = float(self.pipe_top)
+        return lambda t, params: params["lift_speed"] * t.astype(jnp.float32) >= top
 
 
 def check_lift_speed(v) -> None:

@@ -11,7 +11,6 @@ import numpy as np
 
 from jaxca import metrics
 from jaxca.engine import ensemble_keys, simulate
-from jaxca.lattice import CELL_MM
 from jaxca.paper import CREST_MM, SIM_I_MM, SIM_II_MM
 
 
@@ -24,9 +23,9 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
         ``seeds`` keys (common random numbers).
 
     Returns:
-      numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means; on
-      a 3D scene the width is the mean deposit diameter of
-      :func:`jaxca.metrics.diameters_cells`),
+      numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means of
+      :func:`jaxca.metrics.crest_mm`; on a 3D scene the width is the mean
+      deposit diameter),
       ``width_sem``, ``height_sem``, ``edge_hit`` and ``settled`` (fractions);
       ``width_all``, ``height_all`` ``(k, seeds)`` per member; plus
       ``steps``, ``wall_s``, ``members``.  ``stop_at_edge``: see
@@ -39,13 +38,8 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
     per_member = {n: np.repeat(np.broadcast_to(np.asarray(v, np.float32), (k,)), seeds) for n, v in params.items()}
     res = simulate(scene, rule, keys=keys, params=per_member, max_steps=max_steps, progress=progress,
                    stop_at_edge=stop_at_edge)
-    if scene.ndim == 3:  # the 3D crest: mean diameter over directions, tallest column
-        w = metrics.diameters_cells(res.occ).mean(axis=-1).reshape(k, seeds) * CELL_MM
-        h = metrics.column_heights3d(res.occ).max(axis=(-2, -1)).reshape(k, seeds) * CELL_MM
-    else:
-        occ = metrics.crop(res.occ, scene.region)
-        w = metrics.crest_width_cells(occ).reshape(k, seeds) * CELL_MM
-        h = metrics.crest_height_cells(occ).reshape(k, seeds) * CELL_MM
+    occ = res.occ if scene.ndim == 3 else metrics.crop(res.occ, scene.region)
+    w, h = (v.reshape(k, seeds) for v in metrics.crest_mm(occ, scene.ndim))
     sem = (lambda a: a.std(axis=1, ddof=1) / np.sqrt(seeds)) if seeds > 1 else (lambda a: np.zeros(k))
     return {
         "width_mm": w.mean(axis=1), "height_mm": h.mean(axis=1),

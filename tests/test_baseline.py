@@ -67,7 +67,7 @@ def test_numpy_moore3d_step_equals_jax_bit_for_bit(rng):
 def _friction3d_runs(scene, mus, seed, steps, until_settled):
     """Step the JAX runner and the NumPy baseline side by side from the engine's own bits; returns the counts.
 
-    One runner call per step: ``engine._runner`` is ``vmap(make_step(scene, FRICTION3D))`` in the
+    One runner call per step: ``engine.dense_runner`` is ``vmap(make_step(scene, FRICTION3D))`` in the
     settle loop, the compilation that ``simulate`` (and the bench) use.
     """
     from jaxca.rules import FRICTION3D
@@ -76,7 +76,7 @@ def _friction3d_runs(scene, mus, seed, steps, until_settled):
     b = len(mus["mu_grain"])
     mus = {k: np.asarray(v, np.float32) for k, v in mus.items()}
     layout = engine.bit_layout(FRICTION3D.coin_bits, FRICTION3D.ranks)
-    run = engine._runner(scene, FRICTION3D)
+    run = engine.dense_runner(scene, FRICTION3D)
     planes = jax.jit(jax.vmap(lambda k, t: engine.step_bits(k, t, scene.shape, layout[0]), in_axes=(0, None)))
     # Committed to the device as simulate places them, so this test and simulate share one compilation.
     dev = jax.devices()[0]

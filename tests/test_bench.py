@@ -3,7 +3,11 @@ import json
 import math
 import os
 
+import pytest
+
 from jaxca.cli import main
+
+pytestmark = pytest.mark.slow  # the quick bench times every case (the slow tier)
 
 
 def test_bench_quick_json_and_files(tmp_path, capsys):

@@ -10,6 +10,7 @@ from calibrate.targets import Target
 SMALL = small_scene()
 
 
+@pytest.mark.slow
 def test_gradient_check_rows_and_signs():
     r = gradient_check(({"mu_grain": 0.9, "mu_floor": 0.2},), seeds=8, batches=2, steps=40, scene=SMALL,
                        target=Target(150.0, 30.0), progress=False)

@@ -22,6 +22,7 @@ def test_crest_at_uses_common_random_numbers():
     assert a["width_mm"][0] == a["width_mm"][1] and a["members"] == 8
 
 
+@pytest.mark.slow
 def test_synthetic_recovery_within_one_cell():
     """Target made by the exact CA at mu* = (0.7, 0.35); the fit must land within a cell of it."""
     truth = crest_at([{"mu_grain": 0.7, "mu_floor": 0.35}], seeds=64, seed=7, scene=SMALL)
@@ -59,6 +60,7 @@ def test_cli_bad_input(argv, msg, capsys):
     assert msg in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_score_fit_moves_towards_the_target_and_resumes(tmp_path):
     """Two Adam steps on the score gradient, then a resumed third; the fit is checked on the exact CA."""
     from calibrate.fit import score_fit
@@ -119,6 +121,7 @@ def test_cma_baseline_explores_and_beats_its_start():
     assert r.mu["mu_floor"] < 0.43 and r.simulator_calls == 4 and r.exact["seeds"] == 16
 
 
+@pytest.mark.slow
 def test_fit_cli_writes_json_and_plot(tmp_path):
     import json
 
@@ -131,6 +134,7 @@ def test_fit_cli_writes_json_and_plot(tmp_path):
     assert set(d["exact"]["width_mm"]) == {"mean", "sem"} and (out / "fit.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_fit_cli_dim3_has_the_2d_json_and_validates_on_the_exact_3d_ca(tmp_path):
     import json
 
@@ -147,6 +151,7 @@ def test_fit_cli_dim3_has_the_2d_json_and_validates_on_the_exact_3d_ca(tmp_path)
     assert (out3 / "fit.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_fit_cli_dim3_score_fits_with_the_stochastic_3d_rule(tmp_path):
     """Two Adam steps of the 3D score fit from mu_grain 0.5, where the small 3D pile (51 mm) is narrower than the
     60 mm target and the crest is steep in mu_grain (tests/test_score.py), so mu_grain falls."""

@@ -3,7 +3,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca import engine, packed, scenes
+from jaxca import engine, scenes
+from jaxca.engine import packed
 from jaxca.rules import FRICTION, MOORE
 
 
@@ -68,6 +69,6 @@ def test_scene_without_walls_compiles_no_wall_terms():
 def test_scene_without_pipe_compiles_no_schedule():
     lifted = scenes.cylinder(7, 6, margin=8, lift_speed=0.5)
     assert OPEN.param_names == () and lifted.param_names == ("lift_speed",)
-    assert engine.make_solid_fn(OPEN)(jnp.int32(3), {}) is None
-    assert engine.make_schedule_done(OPEN) is None
+    assert OPEN.solid_fn()(jnp.int32(3), {}) is None
+    assert OPEN.schedule_done() is None
     assert _count(_step_jaxpr(OPEN, MOORE)) < _count(_step_jaxpr(lifted, MOORE, {"lift_speed": 0.5}))

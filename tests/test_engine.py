@@ -86,7 +86,7 @@ def test_edge_guard_flags_small_domain():
 
 def test_no_recompile_when_seed_or_params_change():
     scene = scenes.cylinder(7, 5, lift_speed=1.0)
-    run = engine._runner(scene, MOORE)
+    run = engine.dense_runner(scene, MOORE)
     simulate(scene, MOORE, seeds=4, seed=0)
     size = run._cache_size()
     simulate(scene, MOORE, seeds=4, seed=5)

@@ -126,6 +126,7 @@ def test_sim2_direction():
     assert slippery["height_mm"]["mean"] < measured["height_mm"]["mean"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,values,fixed", [
     ("mu_floor", [0.1, 0.2, 0.3, 0.43, 0.6, 0.9, 1.2], {"mu_grain": 0.9}),
     ("mu_grain", [0.3, 0.6, 0.9, 1.2, 1.5], {"mu_floor": 0.43}),
@@ -142,7 +143,7 @@ def test_crest_is_monotone_in_mu(name, values, fixed):
 
 def test_changing_mu_does_not_recompile():
     sc = scenes.cylinder(9, 6, margin=10)
-    run = engine._runner(sc, FRICTION)
+    run = engine.dense_runner(sc, FRICTION)
     simulate(sc, FRICTION, seeds=2, params=MEASURED)
     n = run._cache_size()
     simulate(sc, FRICTION, seeds=2, params={"mu_grain": 0.5, "mu_floor": 0.2, "mu_wall": 3.0})

@@ -6,9 +6,9 @@ import pytest
 
 from jaxca import engine, metrics, scenes
 from jaxca.engine import simulate
-from jaxca.forces3d import force_pass3d
+from jaxca.forces import force_pass as force_pass3d
 from jaxca.rules import FRICTION3D, MOORE3D
-from jaxca.rules.friction3d import FIRST_SLIDE
+from jaxca.rules.friction import FIRST_SLIDE_3D as FIRST_SLIDE
 
 SMALL = scenes.cylinder3d(diameter=7, height=5, margin=7)  # 5 x 21 x 21, 185 grains
 LOW_MU = {"mu_grain": 0.4, "mu_floor": 0.3, "mu_wall": 0.43}  # friction spreads the small heap here
@@ -183,7 +183,7 @@ def _pyramid(shape=(3, 9, 11), c=(4, 5)):
 
 
 def test_line_views_invert_on_a_non_square_lattice():
-    from jaxca.rules.friction3d import _lines, _unlines
+    from jaxca.rules.friction import _lines, _unlines
 
     a = jnp.asarray(np.arange(3 * 5 * 7).reshape(3, 5, 7))
     for axis in (1, 2):
@@ -225,6 +225,7 @@ def _parts(occ, solid, params, key):
     return arrivals, leaving, heads, sliders
 
 
+@pytest.mark.slow
 def test_trains_and_carried_stacks_never_put_two_grains_in_one_cell(pile_among_solids):
     """Exclusion, move by move: every cell receives at most one grain, only where it is free or vacated."""
     occ_r, solid_r = pile_among_solids
@@ -249,7 +250,7 @@ def test_trains_and_carried_stacks_never_put_two_grains_in_one_cell(pile_among_s
 
 def test_changing_mu_does_not_recompile():
     sc = scenes.cylinder3d(diameter=5, height=4, margin=5)  # a scene of its own: its runner starts empty
-    run = engine._runner(sc, FRICTION3D)
+    run = engine.dense_runner(sc, FRICTION3D)
     simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.5})
     n = run._cache_size()
     simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.7, "mu_floor": 0.2})

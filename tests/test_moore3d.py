@@ -85,6 +85,7 @@ def _one_grain_moves(fill, seeds=400):
     return {tuple(np.argwhere(o)[0]) for o in res.occ}
 
 
+@pytest.mark.slow
 def test_priority_edges_before_corners_and_pushed_first():
     """Hand cases: B blocked; which of the 9 cells below does a lone grain take?"""
     edges = {(0, 0, 1), (0, 2, 1), (0, 1, 0), (0, 1, 2)}

@@ -5,6 +5,8 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
+pytestmark = pytest.mark.slow  # every notebook run top to bottom (the slow tier)
+
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "notebooks")
 NAMES = ["01_rules", "02_friction", "03_ensembles", "04_calibration", "05_error_vs_runtime", "06_3d"]
 

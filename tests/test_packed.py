@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxca import baseline, metrics, packed, reference, scenes
-from jaxca.engine import simulate
+from jaxca import baseline, metrics, reference, scenes
+from jaxca.engine import packed, simulate
 from jaxca.rules import FRICTION, MOORE, NEUMANN
 
 from test_engine import random_scene

@@ -12,7 +12,7 @@ def sim1():
 
 
 def test_sim1_reproduced(sim1):
-    """Sim I: 122.5 mm wide, 49.0 mm high (Table 5, heights read swapped: FINDINGS.md)."""
+    """Sim I: 122.5 mm wide, 49.0 mm high (Table 5, heights read swapped: docs/paper-notes.md)."""
     c = metrics.crest(sim1.occ)
     assert abs(c["width_mm"]["mean"] - 122.5) <= 3.5
     assert np.all(metrics.crest_height_cells(sim1.occ) == 14)  # 49.0 mm in every run

@@ -64,7 +64,7 @@ def test_binary_states_reproduce_the_exact_step(rng):
 
 
 def test_mean_field_matches_the_exact_ensemble_on_the_cylinder():
-    """FINDINGS: the expected-flux Moore rule tracks the 512-seed mean occupancy."""
+    """The expected-flux Moore rule tracks the 512-seed mean occupancy."""
     scene = scenes.cylinder(21, 14)
     ens = simulate(scene, MOORE, seeds=512, seed=0)
     mean = ens.occ.mean(axis=0)

@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 
 from calibrate.exact import crest_at, default_scene, small_scene
-from calibrate.score import _crest_cells, score_gradient
+from calibrate.score import score_gradient
 from calibrate.targets import Target
 from jaxca import metrics, simulate
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.lattice import CELL_MM
+from jaxca.metrics import crest_cells as _crest_cells
 from jaxca.rules import FRICTION, FRICTION3D, MOORE3D
 from jaxca.rules.friction import STOCHASTIC_FRICTION
-from jaxca.rules.friction3d import STOCHASTIC_FRICTION3D
+from jaxca.rules.friction import STOCHASTIC_FRICTION3D
 
 SCENE = default_scene()
 
@@ -39,6 +40,7 @@ def test_bad_tau(bad):
         simulate(SCENE, STOCHASTIC_FRICTION, seeds=1, params={"tau": bad})
 
 
+@pytest.mark.slow
 def test_score_gradient_sign_matches_exact_finite_differences():
     """Width-only loss above the target: raising mu_floor narrows the crest, so dL/dmu_floor < 0."""
     target = Target(155.0, 30.0, 1.0, 0.0)
@@ -56,6 +58,7 @@ def test_score_gradient_sign_matches_exact_finite_differences():
 SMALL3 = small_scene(3)
 
 
+@pytest.mark.slow
 def test_cold_stochastic_3d_rule_is_the_exact_3d_rule():
     """At the measured mu and at a low mu where trains and carried stacks occur (friction moves grains there)."""
     keys = ensemble_keys(4, 8)
@@ -80,7 +83,7 @@ def test_hot_stochastic_3d_rule_keeps_mass_and_spreads_more():
 def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     """x decisions read the low 16 bits of the extra plane, y the high 16, each at its own cell in every line view."""
     from jaxca.rules.base import Context
-    from jaxca.rules.friction3d import _lines
+    from jaxca.rules.friction import _lines
 
     seen = []
 
@@ -93,7 +96,7 @@ def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     extra = jnp.asarray(((low + 100) << 16) | low)
     ctx = Context(jnp.zeros(shape, bool), None, None, None, {"tau": jnp.float32(0.1)}, None, extra)
     cases = [(axis, flipped) for axis in (1, 2) for flipped in (False, True)]
-    with patch("jaxca.rules.friction3d._random_bodies", fake):
+    with patch("jaxca.rules.friction._random_bodies", fake):
         for axis, flipped in cases:
             STOCHASTIC_FRICTION3D._bodies(ctx, None, _lines(jnp.zeros(shape, bool), axis), None, None, axis, flipped)
     for (axis, flipped), u in zip(cases, seen):
@@ -102,6 +105,7 @@ def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
         np.testing.assert_array_equal(u, want[..., ::-1] if flipped else want)
 
 
+@pytest.mark.slow
 def test_stochastic_3d_log_probability_has_zero_mean_score():
     """E[d log pi / d mu] = 0 over one step's random bits: log pi is the log-probability of the decisions drawn."""
     rule = STOCHASTIC_FRICTION3D
@@ -128,6 +132,7 @@ def test_score_crest_in_3d_is_crest3d():
         assert float(h) * CELL_MM == c["height_mm"]["mean"]
 
 
+@pytest.mark.slow
 def test_score_gradient_3d_sign_matches_exact_finite_differences():
     """Width-only loss below the target (the small 3D pile is 46-52 mm, the target 60): dL/dmu_grain > 0."""
     target = Target(60.0, 14.0, 1.0, 0.0)

@@ -9,6 +9,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 SCRIPT = textwrap.dedent("""
     import json, jax, numpy as np
     from jaxca import engine, scenes
@@ -18,7 +20,7 @@ SCRIPT = textwrap.dedent("""
     out = {"devices": len(devs)}
     sc = scenes.cylinder(7, 6, margin=8)
     lifted = scenes.cylinder(7, 6, margin=8, lift_speed=0.5)
-    placed = engine._place([np.zeros((6, 3), bool)], 6, None)[0]
+    placed = engine.place([np.zeros((6, 3), bool)], 6, None)[0]
     out["placed_devices"] = len(placed.sharding.device_set)
     out["placed_shape"] = list(placed.shape)
     cases = {
@@ -37,6 +39,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_equals_single_device_bit_for_bit():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,

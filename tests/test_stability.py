@@ -5,6 +5,8 @@ import pytest
 
 from calibrate import stability
 
+pytestmark = pytest.mark.slow  # long runs of every stiff and extreme case (the slow tier)
+
 
 @pytest.mark.parametrize("name", list(stability.CASES))
 def test_stability_case(name):

@@ -14,12 +14,12 @@ import time
 from calibrate.exact import default_scene
 from jaxca import FRICTION, metrics, plotting, scenes, simulate
 from jaxca.rules import FRICTION3D
-from jaxca.paper import MEASURED_MU
+from jaxca.paper import CREST_MM, MEASURED_MU, SIM_II_MM
 
 OUT = os.path.dirname(os.path.abspath(__file__))
 SEEDS = 64
-PAPER_SIM2 = (164.5, 38.5)  # Table 5, heights read swapped (FINDINGS.md section 1)
-TARGET = (155.0, 30.0)
+PAPER_SIM2 = SIM_II_MM  # Table 5, heights read swapped (docs/paper-notes.md section 1)
+TARGET = CREST_MM
 
 
 def crest_row(res, seeds, wall_s):

@@ -10,6 +10,7 @@ import time
 
 
 from jaxca import FRICTION, MOORE, metrics, plotting, scenes, simulate
+from jaxca.paper import CREST_MM
 from jaxca.rules import MOORE3D
 
 OUT = os.path.dirname(os.path.abspath(__file__))
@@ -38,7 +39,7 @@ def main():
     profiles = [("3D Moore (radial, 256 seeds)", *metrics.radial_profile_mm(r3.occ)),
                 ("2D Moore, Sim I (256 seeds)", *metrics.half_profile_mm(r2.occ)),
                 ("2D friction, measured mu (256 seeds)", *metrics.half_profile_mm(r2f.occ))]
-    plotting.plot_radial_profiles(profiles, os.path.join(OUT, "profiles.png"), target=(155.0, 30.0),
+    plotting.plot_radial_profiles(profiles, os.path.join(OUT, "profiles.png"), target=CREST_MM,
                                   title="heap profiles against the rice crest")
     m = rows["moore3d"]
     print(f"3D Moore: diameter {m['diameter_mm']['mean']:.1f} +- {m['diameter_mm']['sem']:.2f} mm "

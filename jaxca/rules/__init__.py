@@ -1,4 +1,5 @@
-"""The paper's local rules.  One module per rule.
+"""The paper's local rules: Tables 1 and 2 (:mod:`jaxca.rules.tables`), their 3D Moore form,
+and the friction rule of Section 4 (2D and 3D, :mod:`jaxca.rules.friction`).
 
 A rule maps a grain's neighbourhood to a proposed move.  It never moves a
 grain itself: the engine (:mod:`jaxca.engine`) collects every proposal,
@@ -11,13 +12,13 @@ Every rule exposes
   "move by ``moves[k-1]``", 0 means "stay";
 * ``ranks``: the acceptance priority class of each move at its target
   (0 is served first; ties inside a class are broken at random);
-* ``propose(occ, blocked_at, coin) -> int8 array``;
+* ``propose(ctx) -> (choice, aux)``: int8 proposals from a
+  :class:`jaxca.rules.base.Context`, and what ``followers`` needs;
 * ``runout_bound(height)``: the furthest a grain starting ``height`` rows
   above the floor can travel sideways, or ``None`` if unbounded.
 """
 from jaxca.rules.base import GravityRule
-from jaxca.rules.friction import FRICTION
-from jaxca.rules.friction3d import FRICTION3D
+from jaxca.rules.friction import FRICTION, FRICTION3D
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
 from jaxca.rules.neumann import NEUMANN

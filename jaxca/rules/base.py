@@ -1,4 +1,4 @@
-"""What every rule provides to the engine (see :mod:`jaxca.rules`)."""
+"""The rule interface: what every rule declares and provides to the engine (see :mod:`jaxca.rules`)."""
 from __future__ import annotations
 
 import abc
@@ -59,6 +59,21 @@ class GravityRule(abc.ABC):
         """Traced parameters this rule reads (none for gravity-only rules)."""
         return ()
 
+    @property
+    def extra_bits(self) -> int:
+        """Random bits per cell the rule needs beyond its coin and priorities (0: none).
+
+        The engine draws them in a plane of their own after all others
+        (``Context.extra``), so every other field's bits are unchanged.  A
+        rule that needs them overrides this (the stochastic friction rules
+        declare it as a field).
+        """
+        return 0
+
+    def default_params(self) -> dict:
+        """Default values of :attr:`param_names` (none for gravity-only rules)."""
+        return {}
+
     def check_param(self, name, value) -> None:
         """Validate a traced parameter outside jit (``ValueError`` if bad)."""
         raise ValueError(f"rule {self.name!r} has no parameter {name!r}")
@@ -73,7 +88,7 @@ class GravityRule(abc.ABC):
 
         Args:
           accepted: list over moves of bool source masks (see
-            :func:`jaxca.engine.accept`).
+            :func:`jaxca.engine.step.accept`).
 
         Returns:
           The list of source masks of every grain that moves, per move.
@@ -86,7 +101,7 @@ class GravityRule(abc.ABC):
 
         Optional: gravity rules whose proposals depend on nothing but the
         neighbourhood and one coin provide it, and then run on the
-        bit-sliced backend (:mod:`jaxca.packed`).  ``None`` means the rule
+        bit-sliced backend (:mod:`jaxca.engine.packed`).  ``None`` means the rule
         has no such form (the friction rule).
         """
         return None

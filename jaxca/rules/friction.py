@@ -1,46 +1,71 @@
-"""Section 4 of the paper: the friction rule (Moore gravity + H > F = mu N).
+"""Section 4 of the paper: the friction rule (Moore gravity + H > F = mu N), on a 2D or cubic lattice.
 
-Every step, on the old state:
+One rule, :class:`FrictionRule`, written once over the lattice's horizontal
+axes (x in 2D; x and y on a cubic lattice, axes (z, x, y)); its fields say
+which gravity rule it extends and how a slide is decided.  Every step, on
+the old state:
 
-1. **Gravity first.**  Every grain the Moore rule (Table 2) moves proposes
-   that move, unchanged.  The paper's "lower vacant cell" is this move: a
-   grain with a vacant cell below or diagonally below goes there.
+1. **Gravity first.**  Every grain the Moore rule (Table 2, or the 3D
+   Moore rule of :mod:`jaxca.rules.moore3d`) moves proposes that move,
+   unchanged.  The paper's "lower vacant cell" is this move.
 2. **Forces.**  For the grains the Moore rule leaves at rest,
-   :func:`jaxca.forces.force_pass` computes N, H and the carries c_R, c_L.
-3. **Slides ("next vacant cell").**  The *pushed chain* is a maximal run of
-   resting grains along a row that are pushed towards +x (D > 0 or a
-   positive carry c_R) and whose last grain has a vacant cell next to it.
-   Its sliding body, the *train*, is the longest end part of the chain whose
-   total push exceeds its total friction: Eq. 1 applied to the body,
-   sum (D - C) > 0 (:func:`_sliding_bodies`; no train when no end part
-   qualifies).  The train's head proposes the sideways move into the vacant
-   cell; mirror for -x.  A grain in a rightward and a leftward train at once
-   is squeezed, and both trains are cancelled.
-4. **Accept** as usual: a grain from above first (rank 0), then diagonal
-   movers (rank 1), then slides (rank 2), random tie-breaks inside a rank.
-5. **Trains move as one body.**  If the head's slide is accepted, every grain
+   :func:`jaxca.forces.force_pass` computes N, the push D_a and the carries
+   c_+a, c_-a along every horizontal axis a.
+3. **Slides ("next vacant cell"), along every line.**  The *pushed chain* is
+   a maximal run of resting grains along a line that are pushed towards +a
+   (D_a > 0 or a positive carry c_+a) and whose last grain has a vacant cell
+   next to it.  Its sliding body, the *train*, is the longest end part of
+   the chain whose total push exceeds its total friction: Eq. 1 applied to
+   the body, sum (D - C) > 0 (:func:`_sliding_bodies`; no train when no end
+   part qualifies), with the step thrust added to the push.  The train's
+   head proposes the sideways move into the vacant cell; mirror for -a.  A
+   grain in a +a and a -a train at once is squeezed, and both trains are
+   cancelled.
+4. **One direction per grain** (cubic lattice).  A grain in an x-train and a
+   y-train at once slides along the axis its force points along: the one
+   with the larger ``|D_a| + c_+a + c_-a``; an exact tie goes to x or y on
+   a fair random bit (the low bit of the grain's Moore coin, unused by a
+   resting grain).  The train along the other axis is cancelled.
+5. **Accept** as usual: the gravity moves first (their own ranks), then the
+   slides (one rank after them), random tie-breaks inside a rank.
+6. **Trains move as one body.**  If the head's slide is accepted, every grain
    of its train moves one cell the same way; if not, none does.  Mass stays
    exact: the tail cell empties and the head's target fills.
-6. **Stacks ride on a sliding body** (:func:`_carry_stacks`).  A grain that
+7. **Stacks ride on a sliding body** (:func:`_carry_stacks`).  A grain that
    makes no move of its own and rests on a grain that slides (B slides) is
    carried one cell the same way when grain-grain friction holds it at least
    as well as the body is held where it slides (mu_grain >= mu_floor for a
    body on the floor), so the pile above a sliding base moves with it as
-   one 2D body.  Done bottom-up over rows; a run of carried
-   grains moves only if the cell past its end is free (vacant, not solid,
-   entered by no accepted move, or its own train head's target), and a free
-   cell claimed from both sides goes to neither, so no cell takes two grains.
+   one body.  Done bottom-up over layers; a run of carried grains moves
+   only if the cell past its end is free (vacant, not solid, entered by no
+   accepted move, or its own train head's target), and a free cell claimed
+   from two or more directions goes to none, so no cell takes two grains.
 
-Move indices: 1 down, 2 lower left, 3 lower right (Table 2), 4 slide +x,
-5 slide -x.  With mu -> infinity no train ever forms and the rule is the
+**How a slide is decided** (the field ``decide``): ``"threshold"`` is the
+paper's deterministic Eq. 1 above (:func:`_sliding_bodies`); ``"random"``
+is the score-function twin used by :mod:`calibrate.score`: each pushed
+chain's body slides with probability sigmoid(E / tau), E its largest
+end-part excess over friction (:func:`_random_bodies`), on a 16-bit uniform
+per cell and axis (the low 16 bits of the extra plane for x, the high 16
+for y), and ``aux[-1]`` is the log-probability of the decisions drawn.  As
+tau -> 0 it becomes the threshold rule (same random fields, the extra plane
+last).  (The +a and -a views of a line share a uniform, but no cell heads
+chains both ways: its two neighbours on the line would be vacant, so no
+grain pushing it is at rest, and its push and both carries are 0.)
+
+Move indices: the gravity rule's moves first (2D: 1 down, 2 lower left,
+3 lower right; 3D: 1-9), then the slides +x, -x (, +y, -y): 4, 5 in 2D,
+10-13 in 3D.  With mu -> infinity no train ever forms and the rule is the
 Moore rule, bit for bit (the Moore rule's random bits come first in the
 layout, see :func:`jaxca.engine.bit_layout`).
 
 Traced parameters: ``mu_grain`` (grain on grain), ``mu_floor`` (grain on the
 floor or another solid below it), ``mu_wall`` (grain pressed against a solid
-side cell; only used where the scene has solid cells).  A scene parameter
-``tilt_deg`` (the tilt-test scene) turns the weight into
-``(cos theta, sin theta)`` components.
+side cell; only used where the scene has solid cells), and ``tau`` (grain
+weights) for the random decision.  A 2D scene parameter ``tilt_deg`` (the
+tilt-test scene) turns the weight into ``(cos theta, sin theta)``
+components; the cubic lattice has no tilt test or glued cells (a clear
+error).
 """
 from __future__ import annotations
 
@@ -51,14 +76,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, force_pass
+from jaxca.forces import PUSH_K, directions, force_pass, offset
 from jaxca.lattice import neighbour, scan_x
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.base import GravityRule
-from jaxca.rules.moore import moore_choice
+from jaxca.rules.moore import MOORE
+from jaxca.rules.moore3d import MOORE3D
 
-SLIDE_RIGHT, SLIDE_LEFT = 4, 5
-
+DECISIONS = ("threshold", "random")
+"""How a slide is decided: Eq. 1 (deterministic), or a sigmoid(E / tau) draw."""
+U_BITS = 16
+"""Random bits per cell and horizontal axis of the ``"random"`` decision."""
 
 
 def check_mu(name, value):
@@ -161,11 +189,36 @@ def _random_bodies(excess, pushed, vacant_next, load, uniform, tau):
     return end, member, jnp.sum(jnp.where(is_head, lp, 0.0))
 
 
+def _lines(a, axis):
+    """``(nz, *horizontal)`` -> ``(lines, n_axis)``: every line along ``axis`` (1 = x, 2 = y) as a row.
+
+    On a 2D lattice and axis 1 this is the array itself.
+    """
+    a = jnp.moveaxis(a, axis, -1)
+    return a.reshape(-1, a.shape[-1])
+
+
+def _unlines(a, shape, axis):
+    """Inverse of :func:`_lines`."""
+    moved = [s for i, s in enumerate(shape) if i != axis] + [shape[axis]]
+    return jnp.moveaxis(a.reshape(moved), -1, axis)
+
+
+flip = lambda a: a[..., ::-1]
+
+
 @dataclass(frozen=True)
 class FrictionRule(GravityRule):
-    """Moore gravity plus the horizontal-force / friction rule of Section 4.
+    """Gravity plus the horizontal-force / friction rule of Section 4 (module docstring).
+
+    Build one with :meth:`build`; the ``moves``, ``ranks``, ``ndim`` and
+    ``coin_bits`` follow from ``gravity``.
 
     Attributes:
+      gravity: the gravity rule that moves first: :data:`jaxca.rules.moore.MOORE`
+        (2D) or :data:`jaxca.rules.moore3d.MOORE3D` (cubic lattice).
+      decide: ``"threshold"`` (Eq. 1, the paper's rule) or ``"random"``
+        (sigmoid(E / tau) decisions, the score-function twin).
       push_k: half-grain geometry constant k (static), see
         :mod:`jaxca.forces`.
       step_thrust: add the step thrust W tan(beta) of step-edge grains to
@@ -173,22 +226,60 @@ class FrictionRule(GravityRule):
         ``False`` gives the rule without it, for comparison.
     """
 
+    gravity: GravityRule = MOORE
+    decide: str = "threshold"
     push_k: float = PUSH_K
     step_thrust: bool = True
 
+    @classmethod
+    def build(cls, name, gravity, decide="threshold", **fields):
+        """The rule ``name`` over ``gravity``: its moves, then one slide per horizontal direction."""
+        n_axes = gravity.ndim - 1
+        slides = tuple(offset(gravity.ndim, 1 + a, s) for a, s in directions(n_axes))
+        ranks = gravity.ranks + (max(gravity.ranks) + 1,) * len(slides)
+        return cls(name=name, moves=gravity.moves + slides, ranks=ranks, ndim=gravity.ndim,
+                   coin_bits=gravity.coin_bits, gravity=gravity, decide=decide, **fields)
+
+    def __post_init__(self):
+        if self.decide not in DECISIONS:
+            raise ValueError(f"decide must be one of {DECISIONS}, got {self.decide!r}")
+        if self.ndim != self.gravity.ndim or self.moves[:self.first_slide - 1] != self.gravity.moves:
+            raise ValueError(f"rule {self.name!r}: moves and ndim must extend its gravity rule's (use build)")
+
+    @property
+    def axes(self):
+        """The horizontal lattice axes (1 = x, 2 = y)."""
+        return tuple(range(1, self.ndim))
+
+    @property
+    def first_slide(self):
+        """Move index of the slide towards +x; +x, -x, +y, -y follow in that order."""
+        return len(self.gravity.moves) + 1
+
+    @property
+    def extra_bits(self):
+        return U_BITS * len(self.axes) if self.decide == "random" else 0
+
     @property
     def param_names(self):
-        return ("mu_grain", "mu_floor", "mu_wall")
+        return ("mu_grain", "mu_floor", "mu_wall") + (("tau",) if self.decide == "random" else ())
 
     def default_params(self):
-        return dict(MEASURED_MU)
+        return dict(MEASURED_MU, **({"tau": 0.1} if self.decide == "random" else {}))
 
     def check_param(self, name, value):
-        check_mu(name, value)
+        if name == "tau":
+            v = np.asarray(value, dtype=float)
+            if not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ValueError(f"tau must be finite and > 0, got {value}")
+        else:
+            check_mu(name, value)
 
     def forces(self, ctx):
         p = ctx.params
-        weight = (1.0, 0.0)
+        if self.ndim > 2 and (ctx.glued is not None or "tilt_deg" in p):
+            raise ValueError("the 3D friction rule has no tilt test or glued cells; use a 2D scene")
+        weight = None
         if "tilt_deg" in p:
             th = jnp.deg2rad(p["tilt_deg"])
             weight = (jnp.cos(th), jnp.sin(th))
@@ -202,121 +293,168 @@ class FrictionRule(GravityRule):
             # pushes it down the step with W tan(beta).  A criterion only: a
             # step that holds carries its grain straight down, so the thrust
             # is not handed on to the supports.
-            f = f._replace(push=f.push + f.step_thrust)
+            f = f._replace(pushes=f.pushes + f.thrusts)
         return f
 
-    def propose(self, ctx):
-        occ = ctx.occ
-        gravity = moore_choice(occ, ctx.blocked_at, ctx.coin)
-        f = self.forces(ctx)
-        vacant_right = ~ctx.blocked_at((0, 1))
-        vacant_left = ~ctx.blocked_at((0, -1))
-        # The pushed chain: resting grains pushed towards +x (or carrying a
-        # rightward excess); its sliding body is the longest end part whose
+    def _bodies(self, ctx, excess, pushed, vacant_next, load, axis, flipped):
+        """Sliding bodies along one line view (+a, or -a on flipped lines): ``(end, member, logp)``."""
+        if self.decide == "threshold":
+            end, member = _sliding_bodies(excess, pushed, vacant_next, load)
+            return end, member, jnp.zeros((), load.dtype)
+        half = (ctx.extra >> (U_BITS * (axis - 1))) & ((1 << U_BITS) - 1)
+        u = _lines((half.astype(jnp.float32) + 0.5) / float(1 << U_BITS), axis)
+        return _random_bodies(excess, pushed, vacant_next, load, flip(u) if flipped else u, ctx.params["tau"])
+
+    def _trains(self, ctx, f, axis):
+        """Trains along one axis, in the line view: ``((in_p, end_p, in_m, end_m), logp)`` (-a ones flipped)."""
+        a = axis - 1
+        L = lambda x: _lines(x, axis)
+        push, resist, load, rest = L(f.pushes[a]), L(f.resist), L(f.load), L(f.at_rest)
+        c_p, c_m = L(f.carry[2 * a]), L(f.carry[2 * a + 1])
+        vac_p = L(~ctx.blocked_at(offset(self.ndim, axis, 1)))
+        vac_m = L(~ctx.blocked_at(offset(self.ndim, axis, -1)))
+        # The pushed chain: resting grains pushed towards +a (or carrying an
+        # excess that way); its sliding body is the longest end part whose
         # total push exceeds its total friction.
-        push_r = f.at_rest & ((f.carry_right > 0) | (f.push > 0))
-        push_l = f.at_rest & ((f.carry_left > 0) | (f.push < 0))
-        end_r, in_r, end_l, in_l, logp = self.bodies(ctx, f, push_r, push_l, vacant_right, vacant_left)
-        squeezed = in_r & in_l[:, ::-1]
-        # A train with a squeezed grain is cancelled: count squeezed grains per train.
-        ok_r = _no_squeezed(in_r, end_r, squeezed)
-        ok_l = _no_squeezed(in_l, end_l, squeezed[:, ::-1])
-        head_r = in_r & (end_r == jnp.arange(occ.shape[1])) & ok_r
-        head_l = (in_l & (end_l == jnp.arange(occ.shape[1])) & ok_l)[:, ::-1]
-        choice = jnp.where(gravity > 0, gravity, jnp.where(head_r, SLIDE_RIGHT, jnp.where(head_l, SLIDE_LEFT, 0)))
-        aux = (in_r & ok_r, end_r, (in_l & ok_l), end_l, f.contact_mu, logp)
+        push_p = rest & ((c_p > 0) | (push > 0))
+        push_m = rest & ((c_m > 0) | (push < 0))
+        end_p, in_p, lp_p = self._bodies(ctx, push - resist, push_p, vac_p, load, axis, False)
+        end_m, in_m, lp_m = self._bodies(ctx, flip(-push - resist), flip(push_m), flip(vac_m), flip(load), axis, True)
+        squeezed = in_p & flip(in_m)
+        in_p = in_p & _no_squeezed(in_p, end_p, squeezed)
+        in_m = in_m & _no_squeezed(in_m, end_m, flip(squeezed))
+        return (in_p, end_p, in_m, end_m), lp_p + lp_m
+
+    def _one_direction(self, ctx, f, trains):
+        """Step 4: a grain in an x-train and a y-train keeps the train along its force's axis."""
+        shape = ctx.occ.shape
+        member = [_unlines(t[0], shape, ax) | _unlines(flip(t[2]), shape, ax) for t, ax in zip(trains, self.axes)]
+        score = [jnp.abs(f.pushes[a]) + f.carry[2 * a] + f.carry[2 * a + 1] for a in (0, 1)]
+        prefer_x = (score[0] > score[1]) | ((score[0] == score[1]) & ((ctx.coin & 1) == 1))
+        both = member[0] & member[1]
+        out = []
+        for axis, lose, (in_p, end_p, in_m, end_m) in zip(self.axes, (both & ~prefer_x, both & prefer_x), trains):
+            lost = _lines(lose, axis)
+            in_p = in_p & _no_squeezed(in_p, end_p, lost)
+            in_m = in_m & _no_squeezed(in_m, end_m, flip(lost))
+            out.append((in_p, end_p, in_m, end_m))
+        return out
+
+    def propose(self, ctx):
+        shape = ctx.occ.shape
+        choice = self.gravity.propose(ctx)[0]
+        f = self.forces(ctx)
+        trains, logps = zip(*[self._trains(ctx, f, axis) for axis in self.axes])
+        if len(self.axes) > 1:
+            trains = self._one_direction(ctx, f, trains)
+        for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip(self.axes, trains)):
+            idx = jnp.arange(in_p.shape[-1])
+            head_p = _unlines(in_p & (end_p == idx), shape, axis)
+            head_m = _unlines(flip(in_m & (end_m == idx)), shape, axis)
+            slide = self.first_slide + 2 * a
+            choice = jnp.where(choice > 0, choice, jnp.where(head_p, slide, jnp.where(head_m, slide + 1, 0)))
+        # aux: (in_p, end_p, in_m, end_m) per axis in the line views, the contact mu, log pi.
+        aux = tuple(x for t in trains for x in t) + (f.contact_mu, functools.reduce(jnp.add, logps))
         return choice.astype(jnp.int8), aux
 
-    def bodies(self, ctx, f, push_r, push_l, vacant_right, vacant_left):
-        """Sliding bodies towards +x and -x (the -x ones on flipped rows); exact Eq. 1."""
-        end_r, in_r = _sliding_bodies(f.push - f.resist, push_r, vacant_right, f.load)
-        end_l, in_l = _sliding_bodies((-f.push - f.resist)[:, ::-1], push_l[:, ::-1], vacant_left[:, ::-1],
-                                      f.load[:, ::-1])
-        return end_r, in_r, end_l, in_l, jnp.zeros((), f.load.dtype)
-
     def followers(self, ctx, aux, accepted):
-        in_r, end_r, in_l, end_l, contact_mu, _ = aux
-        go_r = in_r & jnp.take_along_axis(accepted[SLIDE_RIGHT - 1], end_r, axis=-1)
-        acc_l = accepted[SLIDE_LEFT - 1][:, ::-1]
-        go_l = (in_l & jnp.take_along_axis(acc_l, end_l, axis=-1))[:, ::-1]
+        shape = ctx.occ.shape
+        contact_mu = aux[-2]
+        goes = []
+        for a, axis in enumerate(self.axes):
+            in_p, end_p, in_m, end_m = aux[4 * a: 4 * a + 4]
+            acc_p = _lines(accepted[self.first_slide - 1 + 2 * a], axis)
+            acc_m = flip(_lines(accepted[self.first_slide + 2 * a], axis))
+            goes.append(_unlines(in_p & jnp.take_along_axis(acc_p, end_p, axis=-1), shape, axis))
+            goes.append(_unlines(flip(in_m & jnp.take_along_axis(acc_m, end_m, axis=-1)), shape, axis))
         out = list(accepted)
-        go_r, go_l = _carry_stacks(ctx, accepted, self.moves, go_r, go_l, contact_mu)
-        out[SLIDE_RIGHT - 1] = go_r
-        out[SLIDE_LEFT - 1] = go_l
+        out[self.first_slide - 1:] = _carry_stacks(ctx, accepted, self.moves, goes, contact_mu)
         return out
 
 
 def _run_claims(cand, train, free):
-    """One row, moving towards +x: which candidates move, and the cell each run claims.
+    """Runs moving towards +last axis, batched over leading axes: ``(ok, claim, end)``.
 
-    ``cand``: grains that would be carried by +1; ``train``: grains of this
-    row that already slide by +1 (accepted trains, head last); ``free``:
-    cells no grain enters otherwise.  A maximal run of ``cand | train``
-    moves when the cell just past its end is free or is its train head's own
-    target.  Returns ``(ok, claim)``: per cell, does its run end at such a
-    cell; and the free cells claimed by a run of candidates.
+    ``cand``: grains that would be carried by +1; ``train``: grains that
+    already slide by +1 (accepted trains, head last); ``free``: cells no
+    grain enters otherwise.  A maximal run of ``cand | train`` moves when
+    the cell just past it (``end``, ``n`` past the domain) is free or its
+    train head's own target: ``ok`` per cell; ``claim`` marks the free
+    cells that a run holding candidates moves into.
     """
-    nx = cand.shape[-1]
-    idx = jnp.arange(nx)
+    n = cand.shape[-1]
+    idx = jnp.arange(n)
     member = cand | train
-    end = jax.lax.cummin(jnp.where(member, nx, idx), axis=0, reverse=True)
-    head_target = jnp.concatenate([jnp.zeros((1,), bool), train[:-1]])
-    end_ok = jnp.concatenate([free | head_target, jnp.zeros((1,), bool)])  # index nx: off the domain
-    ok = member & end_ok[end]
-    claims = jnp.zeros((nx + 1,), bool).at[jnp.where(cand & ok, end, nx)].set(True)[:nx] & free
-    return ok, claims
+    end = jax.lax.cummin(jnp.where(member, n, idx), axis=member.ndim - 1, reverse=True)
+    pad = jnp.zeros(member.shape[:-1] + (1,), bool)
+    head_target = jnp.concatenate([pad, train[..., :-1]], axis=-1)
+    end_ok = jnp.concatenate([free | head_target, pad], axis=-1)
+    ok = member & jnp.take_along_axis(end_ok, end, axis=-1)
+    # Does the run up to x hold a candidate?  Count candidates since the last non-member cell.
+    cs = jnp.cumsum(cand.astype(jnp.int32), axis=-1)
+    last_non = jax.lax.cummax(jnp.where(member, -1, idx), axis=member.ndim - 1)
+    before = jnp.where(last_non >= 0, jnp.take_along_axis(cs, jnp.maximum(last_non, 0), axis=-1), 0)
+    has = member & (cs - before > 0)
+    claim = free & jnp.concatenate([pad, has[..., :-1]], axis=-1)
+    return ok, claim, end
 
 
-def _carry_stacks(ctx, accepted, moves, go_r, go_l, contact_mu):
-    """Grains resting on a sliding grain slide with it (bottom-up over rows).
+def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
+    """Grains resting on a sliding grain slide with it, bottom-up over layers (module docstring, step 7).
 
-    A grain whose cell below (B) slides by +1 and that makes no move of its
-    own is carried by +1 when (a) grain-grain friction holds it to the body
-    at least as well as the body is held where it slides (mu_grain >= the
-    body's contact mu: mu_floor for a body on the floor), and (b) the run of
-    carried or sliding grains of its row that it belongs to ends at a free
-    cell: vacant, not solid, and the target of no accepted move (or the
-    target of that run's own train head).  Mirror for -1.  A free cell
-    claimed from both sides goes to neither, so every cell receives at most
-    one grain.
+    A grain whose cell below (B) slides in direction j and that makes no
+    move of its own is carried one cell that way when (a) grain-grain
+    friction holds it to the body at least as well as the body is held
+    where it slides (mu_grain >= the body's contact mu: mu_floor for a body
+    on the floor), and (b) the run of carried or sliding grains of its line
+    that it belongs to ends at a free cell: vacant, not solid, and the
+    target of no accepted move (or the target of that run's own train
+    head).  A free cell claimed from two or more directions goes to none,
+    so every cell receives at most one grain.
+
+    ``goes``: the train movers per direction (+x, -x[, +y, -y]).  Returns
+    the movers of the slide moves, trains and carried stacks together.
     """
     mu_grain = ctx.params["mu_grain"]
     occ = ctx.occ
     taken = functools.reduce(
-        jnp.logical_or, [neighbour(a, tuple(-o for o in d), False) for a, d in zip(accepted, moves)]
-    )
-    busy = functools.reduce(jnp.logical_or, accepted) | go_r | go_l
+        jnp.logical_or, [neighbour(a, tuple(-o for o in d), False) for a, d in zip(accepted, moves)])
+    busy = functools.reduce(jnp.logical_or, list(accepted) + list(goes))
     free = ~occ & ~taken
     if ctx.solid is not None:
         free = free & ~ctx.solid
+    dirs = directions(occ.ndim - 1)
 
-    def row(carry, x):
-        below_r, below_l, body_mu_r, body_mu_l = carry
-        o, bz, fr, tr, tl, cmu = x
-        cand_r = o & below_r & ~bz & (mu_grain >= body_mu_r)
-        cand_l = o & below_l & ~bz & (mu_grain >= body_mu_l)
-        ok_r, claim_r = _run_claims(cand_r, tr, fr)
-        ok_l, claim_l = _run_claims(cand_l[::-1], tl[::-1], fr[::-1])
-        ok_l, claim_l = ok_l[::-1], claim_l[::-1]
-        clash = claim_r & claim_l
-        nx = o.shape[0]
-        idx = jnp.arange(nx)
-        end_r = jax.lax.cummin(jnp.where(cand_r | tr, nx, idx), axis=0, reverse=True)
-        end_l = nx - 1 - jax.lax.cummin(jnp.where((cand_l | tl)[::-1], nx, idx), axis=0, reverse=True)[::-1]
-        clash_pad = jnp.concatenate([clash, jnp.zeros((1,), bool)])
-        clash_pad_l = jnp.concatenate([jnp.zeros((1,), bool), clash])  # index shifted by one: -1 -> 0
-        mv_r = tr | (cand_r & ok_r & ~clash_pad[end_r])
-        mv_l = tl | (cand_l & ok_l & ~clash_pad_l[end_l + 1])
+    # Layer views: direction j moves along layer axis dirs[j][0], flipped for -.
+    def view(a, j):
+        a = jnp.moveaxis(a, dirs[j][0], -1)
+        return a[..., ::-1] if dirs[j][1] < 0 else a
+
+    def unview(a, j):
+        a = a[..., ::-1] if dirs[j][1] < 0 else a
+        return jnp.moveaxis(a, -1, dirs[j][0])
+
+    def layer(carry, x):
+        belows, mus = carry
+        o, bz, fr, trains, cmu = x
+        cands = [o & b & ~bz & (mu_grain >= m) for b, m in zip(belows, mus)]
+        runs = [_run_claims(view(c, j), view(t, j), view(fr, j)) for j, (c, t) in enumerate(zip(cands, trains))]
+        claims = functools.reduce(jnp.add, [unview(r[1], j).astype(jnp.int32) for j, r in enumerate(runs)])
+        clash = claims > 1
+        moving = []
+        for j, ((ok, _, end), c, t) in enumerate(zip(runs, cands, trains)):
+            cl = view(clash, j)
+            cl = jnp.concatenate([cl, jnp.zeros(cl.shape[:-1] + (1,), bool)], axis=-1)
+            moving.append(t | (c & unview(ok & ~jnp.take_along_axis(cl, end, axis=-1), j)))
         # The body's contact mu rides up the stack; a train cell starts its own.
-        mu_r = jnp.where(tr, cmu, body_mu_r)
-        mu_l = jnp.where(tl, cmu, body_mu_l)
-        return (mv_r, mv_l, mu_r, mu_l), (mv_r, mv_l)
+        new_mus = [jnp.where(t, cmu, m) for t, m in zip(trains, mus)]
+        return (moving, new_mus), jnp.stack(moving)
 
-    nx = occ.shape[1]
-    zero = jnp.zeros((nx,), contact_mu.dtype)
-    init = (jnp.zeros((nx,), bool), jnp.zeros((nx,), bool), zero, zero)
-    _, (mv_r, mv_l) = jax.lax.scan(row, init, (occ, busy, free, go_r, go_l, contact_mu))
-    return mv_r, mv_l
+    layer_shape = occ.shape[1:]
+    zb = [jnp.zeros(layer_shape, bool)] * len(dirs)
+    zm = [jnp.zeros(layer_shape, contact_mu.dtype)] * len(dirs)
+    _, mv = jax.lax.scan(layer, (zb, zm), (occ, busy, free, jnp.stack(goes, axis=1), contact_mu))
+    return [mv[:, j] for j in range(len(dirs))]
 
 
 def _no_squeezed(in_train, end, squeezed):
@@ -330,52 +468,17 @@ def _no_squeezed(in_train, end, squeezed):
     return jnp.take_along_axis(counts, end, axis=-1) == 0
 
 
-@dataclass(frozen=True)
-class StochasticFrictionRule(FrictionRule):
-    """The friction rule with random slide decisions (the score-function twin).
+FRICTION = FrictionRule.build("friction", MOORE)
+"""The paper's friction rule on a 2D lattice: moves 1-3 Moore, 4 slide +x, 5 slide -x; ranks 0, 1, 1, 2, 2."""
 
-    Each pushed chain's body slides with probability sigmoid(E / tau), E its
-    largest end-part excess over friction (see :func:`_random_bodies`);
-    everything else (gravity, acceptance, carried stacks) is the exact rule.
-    As tau -> 0 it becomes :data:`FRICTION`.  The step's ``aux[-1]`` is the
-    log-probability of its decisions, differentiable in mu (and tau).
-    Traced parameter ``tau`` (grain weights) joins the three mu.
-    """
+STOCHASTIC_FRICTION = FrictionRule.build("friction-stochastic", MOORE, "random")
+""":data:`FRICTION` with random slide decisions (16 extra bits per cell), for :mod:`calibrate.score`."""
 
-    extra_bits: int = 16
+FRICTION3D = FrictionRule.build("friction3d", MOORE3D)
+"""The friction rule on a cubic lattice: moves 1-9 3D Moore, 10-13 slides +x, -x, +y, -y (rank 3)."""
 
-    @property
-    def param_names(self):
-        return ("mu_grain", "mu_floor", "mu_wall", "tau")
+STOCHASTIC_FRICTION3D = FrictionRule.build("friction3d-stochastic", MOORE3D, "random")
+""":data:`FRICTION3D` with random slide decisions (32 extra bits per cell: x low, y high)."""
 
-    def default_params(self):
-        return dict(MEASURED_MU, tau=0.1)
-
-    def check_param(self, name, value):
-        if name == "tau":
-            v = np.asarray(value, dtype=float)
-            if not np.all(np.isfinite(v)) or np.any(v <= 0):
-                raise ValueError(f"tau must be finite and > 0, got {value}")
-        else:
-            check_mu(name, value)
-
-    def bodies(self, ctx, f, push_r, push_l, vacant_right, vacant_left):
-        u = (ctx.extra.astype(jnp.float32) + 0.5) / float(1 << self.extra_bits)
-        tau = ctx.params["tau"]
-        end_r, in_r, lp_r = _random_bodies(f.push - f.resist, push_r, vacant_right, f.load, u, tau)
-        end_l, in_l, lp_l = _random_bodies((-f.push - f.resist)[:, ::-1], push_l[:, ::-1], vacant_left[:, ::-1],
-                                           f.load[:, ::-1], u[:, ::-1], tau)
-        return end_r, in_r, end_l, in_l, lp_r + lp_l
-
-
-FRICTION = FrictionRule(
-    name="friction",
-    moves=((-1, 0), (-1, -1), (-1, 1), (0, 1), (0, -1)),
-    ranks=(0, 1, 1, 2, 2),
-)
-
-STOCHASTIC_FRICTION = StochasticFrictionRule(
-    name="friction-stochastic",
-    moves=FRICTION.moves,
-    ranks=FRICTION.ranks,
-)
+FIRST_SLIDE_3D = FRICTION3D.first_slide
+"""Move index of the cubic lattice's first slide (+x)."""

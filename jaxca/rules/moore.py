@@ -38,9 +38,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax.numpy as jnp
-
-from jaxca.rules.base import GravityRule
+from jaxca.rules.tables import TableRule
 
 DOWN, DOWN_LEFT, DOWN_RIGHT = 1, 2, 3
 
@@ -51,7 +49,7 @@ def moore_moves(occ, blocked_at, heads):
     Only ``&``, ``|``, ``^`` and ``~`` are used, so the same code runs on
     bool cells (``occ`` bool ``(nz, nx)``, ``heads`` the grain's coin) and
     on bit-sliced words (uint32 ``(nz, nx)``, bit j = ensemble member j; see
-    :mod:`jaxca.packed`).  See the module docstring for the rows.
+    :mod:`jaxca.engine.packed`).  See the module docstring for the rows.
     """
     below = blocked_at((-1, 0))
     dl = blocked_at((-1, -1))
@@ -68,20 +66,9 @@ def moore_moves(occ, blocked_at, heads):
     return down, go_left, go_right
 
 
-def moore_choice(occ, blocked_at, coin):
-    """Table 2 as proposals: int8 ``(nz, nx)``, 0 stay, 1 down, 2 lower left, 3 lower right."""
-    down, go_left, go_right = moore_moves(occ, blocked_at, (coin & 1).astype(bool))
-    return jnp.where(
-        down, DOWN, jnp.where(go_left, DOWN_LEFT, jnp.where(go_right, DOWN_RIGHT, 0))
-    ).astype(jnp.int8)
-
-
 @dataclass(frozen=True)
-class MooreRule(GravityRule):
+class MooreRule(TableRule):
     """Table 2, Moore's neighbourhood, 2D."""
-
-    def propose(self, ctx):
-        return moore_choice(ctx.occ, ctx.blocked_at, ctx.coin), None
 
     def move_masks(self, occ, blocked_at, heads):
         return moore_moves(occ, blocked_at, heads)

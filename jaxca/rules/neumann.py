@@ -25,9 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax.numpy as jnp
-
-from jaxca.rules.base import GravityRule
+from jaxca.rules.tables import TableRule
 
 DOWN, LEFT, RIGHT = 1, 2, 3
 
@@ -45,20 +43,9 @@ def neumann_moves(occ, blocked_at, heads):
     return down, go_left, go_right
 
 
-def neumann_choice(occ, blocked_at, coin):
-    """Table 1 for every cell at once.  Returns int8: 0 stay, 1 down, 2 left, 3 right."""
-    down, go_left, go_right = neumann_moves(occ, blocked_at, (coin & 1).astype(bool))
-    return jnp.where(
-        down, DOWN, jnp.where(go_left, LEFT, jnp.where(go_right, RIGHT, 0))
-    ).astype(jnp.int8)
-
-
 @dataclass(frozen=True)
-class NeumannRule(GravityRule):
+class NeumannRule(TableRule):
     """Table 1, von Neumann's neighbourhood, 2D."""
-
-    def propose(self, ctx):
-        return neumann_choice(ctx.occ, ctx.blocked_at, ctx.coin), None
 
     def move_masks(self, occ, blocked_at, heads):
         return neumann_moves(occ, blocked_at, heads)

@@ -1,4 +1,4 @@
-"""Bit-sliced ensembles: 32 members of an ensemble in the bits of one word.
+"""The packed backend: bit-sliced ensembles, 32 members of an ensemble in the bits of one word.
 
 The gravity rules (Tables 1 and 2) are boolean functions of a cell's
 neighbourhood and one coin.  Storing member ``j`` of a group of 32 in bit
@@ -43,8 +43,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxca.engine.devices import place
+from jaxca.engine.settle import run_chunks, settle_loop
 from jaxca.lattice import neighbour, side_edge_mask
 from jaxca.rules.base import GravityRule
+from jaxca.scenes import Scene
 
 WORD = 32
 """Members per word."""
@@ -127,8 +130,9 @@ def step_coins(gkeys, t, shape):
     """uint32 ``(G, *shape)``: the coins of step ``t`` for every group.
 
     Threefry in its non-partitionable form, which uses both 32-bit halves
-    of every threefry block (1.75x the words per second on this CPU); each
-    group's bits come from its own key, so sharding over groups is unaffected.
+    of every threefry block (more words per second; measured in
+    ``docs/performance.md``); each group's bits come from its own key, so
+    sharding over groups is unaffected.
     """
     with jax.threefry_partitionable(False):
         return jax.vmap(lambda k: jax.random.bits(jax.random.fold_in(k, t), shape, jnp.uint32))(gkeys)
@@ -146,18 +150,16 @@ def _member_bits(x, axes):
 
 
 @functools.lru_cache(maxsize=64)
-def packed_runner(scene, rule: GravityRule):
-    """Jitted chunk runner of a packed ensemble (the loop is :func:`jaxca.engine.settle_loop`).
+def packed_runner(scene: Scene, rule: GravityRule):
+    """Jitted chunk runner of a packed ensemble (the loop is :func:`jaxca.engine.settle.settle_loop`).
 
     ``run(words, gkeys, params, t, last_move, edge_hit, t_stop)`` with words
     uint32 ``(G, *shape)``, ``last_move`` int32 and ``edge_hit`` bool
     ``(G, 32)`` (one per member) and scalar scene ``params``.
     """
-    from jaxca.engine import make_schedule_done, make_solid_fn, settle_loop
-
     step = jax.vmap(make_packed_step(rule), in_axes=(0, 0, None))
-    solid_at = make_solid_fn(scene)
-    done_fn = make_schedule_done(scene)
+    solid_at = scene.solid_fn()
+    done_fn = scene.schedule_done()
     edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
     spatial = tuple(range(1, scene.ndim + 1))
 
@@ -169,3 +171,41 @@ def packed_runner(scene, rule: GravityRule):
         return loop(words, t, last_move, edge_hit, t_stop)
 
     return jax.jit(run)
+
+
+def simulate_packed(scene: Scene, rule: GravityRule, seed, n, occ0, p, max_steps, chunk, progress, devices,
+                    first_group=0):
+    """The packed backend of :func:`jaxca.engine.simulate`.
+
+    Args:
+      seed, n: the ensemble's seed and size; ``first_group`` the index of its first group of 32.
+      occ0: bool ``(n, *shape)`` initial grains.
+      p: resolved params (:func:`jaxca.engine.params.resolve_params`), each float32 ``(n,)``;
+        every value must be the same for the whole ensemble.
+
+    Returns:
+      ``(occ, steps, last_move, edge_hit)``: bool ``(n, *shape)``, the steps run, and int32 and
+      bool ``(n,)`` per member.
+    """
+    scalar = {}
+    for k, v in p.items():
+        v = np.asarray(v)
+        if not np.all(v == v[0]):
+            raise ValueError(f"the packed backend needs one value of {k!r} for the whole ensemble "
+                             "(its 32 members per word share the geometry); use backend='dense' for a sweep")
+        scalar[k] = jnp.float32(v[0])
+    g = n_groups(n)
+    words, gkeys = place([pack(occ0), group_keys(seed, g, first_group)], g, devices)
+    m = words.shape[0]
+    run = packed_runner(scene, rule)
+    carry = (words, *start_carry(m))
+
+    def chunk_run(words, t, last_move, edge_hit, stop):
+        return run(words, gkeys, scalar, t, last_move, edge_hit, stop)
+
+    words, t, last_move, edge_hit = run_chunks(chunk_run, carry, max_steps, chunk, progress)
+    words = np.asarray(jax.block_until_ready(words))[:g]
+    occ = unpack(words, n)
+    last_move = np.asarray(last_move)[:g].reshape(-1)[:n]
+    edge_hit = np.asarray(edge_hit)[:g].reshape(-1)[:n]
+    return occ, int(t), last_move, edge_hit

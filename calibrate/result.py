@@ -1,0 +1,32 @@
+"""What a fit returns: :class:`FitResult`, built once, with its JSON record."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """A finished fit.  ``exact`` and ``loss`` are the reported result: the exact CA at ``mu`` on fresh seeds."""
+
+    method: str
+    mu: dict  # mu_grain, mu_floor, mu_wall at the fit
+    exact: dict  # see calibrate.fit.validate
+    loss: float  # the exact loss at the fit
+    loss_history: list  # the search loss per iteration
+    iterations: int
+    simulator_calls: int  # compiled ensemble runs, the validation included
+    members: int  # ensemble members run, the validation included
+    wall_s: float
+    grid: dict  # names, and for the grid method the first round's axes, loss and crests
+    trajectory: tuple = ()  # calibrate.loops.TraceRow per iteration
+    checks: list | None = None  # relaxed with the exact residual: the exact crest at each iterate
+    iteration_wall_s: list | None = None  # cumulative wall time at the end of each iteration
+
+    def to_json(self) -> dict:
+        return {
+            "method": self.method, "mu": self.mu, "exact": self.exact, "loss": self.loss,
+            "loss_history": self.loss_history, "iterations": self.iterations,
+            "simulator_calls": self.simulator_calls, "ensemble_members": self.members, "wall_s": self.wall_s,
+            "grid": self.grid, "trajectory": [row.flat() for row in self.trajectory], "exact_checks": self.checks,
+            "iteration_wall_s": self.iteration_wall_s,
+        }

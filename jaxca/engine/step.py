@@ -1,0 +1,193 @@
+"""The step kernel: one synchronous update, propose / accept / commit (mass-exact by construction).
+
+One step of the CA, for any rule and any lattice dimension:
+
+1. **Propose.**  Every grain computes one proposed move from the *old*
+   state (:meth:`jaxca.rules.GravityRule.propose`).  Rules only propose
+   moves into vacant, non-solid cells.
+2. **Accept.**  Every vacant cell accepts at most one proposer: the lowest
+   acceptance rank first (a grain from straight above beats the diagonal or
+   sideways ones); within a rank the proposer whose random priority drawn
+   *at the target cell for that move direction* is largest wins; an exact
+   tie of the 32-bit priorities goes to the lower move index.
+3. **Commit.**  Each accepted grain leaves its source and fills its target.
+
+Each target takes at most one grain and each grain makes at most one move,
+so the grain count is exact.
+
+Randomness: step ``t`` of a run with key ``k`` draws
+one uint32 plane per cell from ``fold_in(fold_in(k, t), p)`` (see
+:func:`step_bits`), usually a single 32-bit word per cell.  The word is cut
+into fields by :func:`bit_layout`: first the grain's own coin
+(``rule.coin_bits`` wide), then one 15-bit acceptance priority for each move
+that shares its rank with another move.  A tie of two 15-bit priorities
+(probability 2**-15 per contested cell) goes to the lower move index; that
+is the only bias in the tie-break.  A rule with ``extra_bits > 0`` gets a
+plane of its own after all others.  A run is therefore a pure function of
+its key.
+
+The pure step is ``step(state, key, params) -> state`` from
+:func:`make_step`, on one lattice ``occ`` bool ``(nz, nx[, ny])``; running
+it to rest is :mod:`jaxca.engine.settle`.
+"""
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxca.lattice import neighbour
+from jaxca.rules.base import Context, GravityRule
+from jaxca.scenes import Scene
+
+
+class State(NamedTuple):
+    """CA state: ``occ`` bool ``(nz, nx[, ny])`` grains, ``t`` int32 step count."""
+
+    occ: jnp.ndarray
+    t: jnp.ndarray
+
+
+PRIO_BITS = 15
+"""Width of one acceptance-priority field."""
+
+
+def step_bits(key, t, shape, planes):
+    """The random bits of step ``t``: uint32 ``(planes, *shape)``.
+
+    Plane ``p`` is drawn from ``fold_in(fold_in(key, t), p)`` on its own, so
+    a rule with more planes sees the same first planes as one with fewer:
+    the friction rule and the Moore rule share their Moore bits.
+    """
+    k = jax.random.fold_in(key, t)
+    return jnp.stack([jax.random.bits(jax.random.fold_in(k, p), shape, jnp.uint32) for p in range(planes)])
+
+
+@functools.lru_cache(maxsize=None)
+def bit_layout(coin_bits: int, ranks: tuple[int, ...]):
+    """Where each random field lives in a cell's words.
+
+    Returns ``(planes, coin, prio)`` where ``coin = (plane, shift, width)``
+    and ``prio[m]`` is ``(plane, shift, width)`` for a move whose rank class
+    has other members, or ``None`` for a move alone in its class (it never
+    needs a tie-break).  Fields never straddle two words.
+    """
+    fields = []
+    plane, shift = 0, 0
+
+    def alloc(width):
+        nonlocal plane, shift
+        if shift + width > 32:
+            plane, shift = plane + 1, 0
+        spec = (plane, shift, width)
+        shift += width
+        return spec
+
+    coin = alloc(coin_bits)
+    for r in ranks:
+        fields.append(alloc(PRIO_BITS) if ranks.count(r) > 1 else None)
+    return plane + 1, coin, tuple(fields)
+
+
+def bit_field(bits, spec):
+    """Extract ``(plane, shift, width)`` from uint32 ``bits (planes, *shape)``."""
+    plane, shift, width = spec
+    word = bits[plane] >> shift if shift else bits[plane]
+    return word if shift + width == 32 else word & ((1 << width) - 1)
+
+
+def accept(choice, moves, ranks, prio):
+    """Step 2 of the update, for any dimension.
+
+    Args:
+      choice: int8 ``shape``, proposals (0 stay, m = ``moves[m-1]``).
+      moves: static tuple of offsets.
+      ranks: static tuple, acceptance class per move (0 served first).
+      prio: per move, uint32 ``shape`` priority of move m at the target, or
+        ``None`` for a move alone in its rank class.
+
+    Returns:
+      list over moves of bool ``shape`` masks: the *sources* whose proposal
+      was accepted.
+    """
+    # incoming[m][c]: the grain at c - moves[m] proposes to move into c.
+    incoming = [neighbour(choice == m + 1, tuple(-o for o in d), False) for m, d in enumerate(moves)]
+    best_rank = functools.reduce(
+        jnp.minimum, [jnp.where(inc, r, len(moves)) for inc, r in zip(incoming, ranks)]
+    )
+    eligible = [inc & (best_rank == r) for inc, r in zip(incoming, ranks)]
+    best_prio = functools.reduce(
+        jnp.maximum,
+        [jnp.where(e, prio[m], jnp.uint32(0)) for m, e in enumerate(eligible) if prio[m] is not None],
+        jnp.uint32(0),
+    )
+    taken = jnp.zeros_like(choice, dtype=bool)
+    accepted = []
+    for m, (d, e) in enumerate(zip(moves, eligible)):
+        win = e & ~taken if prio[m] is None else e & (prio[m] == best_prio) & ~taken
+        taken = taken | win
+        accepted.append(neighbour(win, d, False))
+    return accepted
+
+
+def commit(occ, movers, moves):
+    """Step 3: every grain in ``movers[m]`` moves by ``moves[m]``.
+
+    ``movers`` are source masks (accepted proposers plus, for the friction
+    rule, the grains of a train that follow its accepted head).  Sources are
+    emptied first, then targets filled, so a train may move into cells that
+    its own members vacate.
+    """
+    leaving = functools.reduce(jnp.logical_or, movers)
+    arriving = functools.reduce(
+        jnp.logical_or, [neighbour(mv, tuple(-o for o in d), False) for mv, d in zip(movers, moves)]
+    )
+    return (occ & ~leaving) | arriving
+
+
+def check_shape(scene: Scene, rule: GravityRule):
+    """``ValueError`` unless ``rule`` and ``scene`` have the same lattice dimension."""
+    if scene.ndim != rule.ndim:
+        raise ValueError(f"rule {rule.name!r} is {rule.ndim}-D but scene {scene.name!r} is {scene.ndim}-D")
+
+
+def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
+    """Build the pure one-step update of ``rule`` on ``scene``.
+
+    Returns:
+      ``step(state, key, params) -> state`` for one lattice; ``params`` is a
+      dict of scalar arrays named by ``scene.param_names + rule.param_names``.
+      ``vmap`` it over keys (an ensemble) and over params (a sweep).  With
+      ``with_aux`` the step returns ``(state, aux)``, the rule's proposal
+      by-products (the score-function estimator reads its log-probabilities).
+
+    A rule with ``extra_bits > 0`` gets that many more random bits per cell
+    in a plane of their own, after all others (``Context.extra``), so the
+    bits of every other field are unchanged.
+    """
+    check_shape(scene, rule)
+    solid_at = scene.solid_fn()
+    planes, coin_spec, prio_spec = bit_layout(rule.coin_bits, rule.ranks)
+    extra_spec = None
+    if rule.extra_bits:
+        extra_spec = (planes, 0, rule.extra_bits)
+        planes += 1
+    glued = None if scene.glued is None else jnp.asarray(scene.glued)
+
+    def step(state: State, key, params):
+        occ, t = state
+        bits = step_bits(key, t, occ.shape, planes)
+        solid = solid_at(t, params)
+        blocked = occ if solid is None else occ | solid
+        extra = None if extra_spec is None else bit_field(bits, extra_spec)
+        ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued,
+                      extra)
+        choice, aux = rule.propose(ctx)
+        prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
+        movers = rule.followers(ctx, aux, accept(choice, rule.moves, rule.ranks, prio))
+        new = State(commit(occ, movers, rule.moves), t + 1)
+        return (new, aux) if with_aux else new
+
+    return step
