@@ -2,23 +2,22 @@
 
 * :mod:`calibrate.targets` -- the measured rice crest (Table 3) and errors;
 * :mod:`calibrate.loss` -- the crest loss, the one every fit and estimator uses;
-* :mod:`calibrate.exact` -- the exact friction CA as the judge of every fit;
-* :mod:`calibrate.relaxed` -- the relaxed-model gradient of the crest loss;
-* :mod:`calibrate.score` -- the score-function gradient of the crest loss;
+* :mod:`calibrate.judge` -- the exact friction CA as the judge of every fit;
+* :mod:`calibrate.estimators.relaxed` -- the relaxed-model gradient of the crest loss;
+* :mod:`calibrate.estimators.score` -- the score-function gradient of the crest loss;
 * :mod:`calibrate.fit` -- the fits: relaxed (default), score, grid and
   CMA-ES, each validated on the exact CA; their loops in
-  :mod:`calibrate.loops` (optax for the gradient methods, ask/tell for the
-  others), their result in :mod:`calibrate.result`, their figures in
+  :mod:`calibrate.fit.loops` (optax for the gradient methods, ask/tell for the
+  others), their result in :mod:`calibrate.fit.result`, their figures in
   :mod:`calibrate.plots`;
-* :mod:`calibrate.gradcheck`, :mod:`calibrate.landscape` -- both estimators
+* :mod:`calibrate.estimators.gradcheck`, :mod:`calibrate.landscape` -- both estimators
   against exact finite differences, and the exact loss over a grid of mu;
 * :mod:`calibrate.report`, :mod:`calibrate.stability` -- error against run
   time, and the stability suite;
 * ``python -m calibrate {fit,gradcheck,landscape,report}`` -- the command line.
 """
-from calibrate.fit import cma_fit, grid_fit, relaxed_fit, score_fit
+from calibrate.fit import FitResult, cma_fit, grid_fit, relaxed_fit, score_fit
 from calibrate.loss import loss
-from calibrate.result import FitResult
 from calibrate.targets import EXPERIMENT, Target, relative_errors
 
 __all__ = ["EXPERIMENT", "FitResult", "Target", "cma_fit", "grid_fit", "loss", "relative_errors", "relaxed_fit",

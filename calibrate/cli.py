@@ -9,9 +9,9 @@ import sys
 import numpy as np
 
 from calibrate import landscape
-from calibrate.exact import crest_at, default_scene, small_scene
+from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import cma_fit, grid_fit, reachability_warning, relaxed_fit, score_fit
-from calibrate.gradcheck import gradient_check, table
+from calibrate.estimators.gradcheck import gradient_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibrate.exact import crest_at
-from calibrate.loops import BOUNDS
+from calibrate.judge import crest_at
+from calibrate.fit.loops import BOUNDS
 from calibrate.loss import loss
 from calibrate.plots import plot_landscape
 from calibrate.targets import Target

@@ -28,16 +28,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calibrate.exact import crest_at, default_scene, small_scene
+from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import cma_fit, grid_fit, relaxed_fit, score_fit
-from calibrate.loops import TraceRow
+from calibrate.fit.loops import TraceRow
 from calibrate.loss import loss
-from calibrate.relaxed import relaxed_gradient
-from calibrate.score import score_gradient
+from calibrate.estimators.relaxed import relaxed_gradient
+from calibrate.estimators.score import score_gradient
 from calibrate.stability import run_suite
 from calibrate.targets import EXPERIMENT, Target
-from jaxca.relax import soft_crest_mm
-from jaxca.relax_friction import relaxed_friction_run
+from jaxca.twin.gravity import soft_crest_mm
+from jaxca.twin.friction import relaxed_friction_run
 from jaxca.paper import MEASURED_MU
 
 SMALL = small_scene()

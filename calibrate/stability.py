@@ -11,16 +11,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calibrate.exact import small_scene as _small  # scenes hash by value: every call shares the compilations
+from calibrate.judge import small_scene as _small  # scenes hash by value: every call shares the compilations
 from calibrate.fit import reachability_warning, relaxed_fit, validate
-from calibrate.relaxed import relaxed_gradient
+from calibrate.estimators.relaxed import relaxed_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca import metrics, scenes, simulate
 from jaxca.engine import ensemble_keys, resolve_params
 from jaxca.forces import force_pass
 from jaxca.paper import MEASURED_MU
-from jaxca.relax import soft_crest_mm
-from jaxca.relax_friction import relaxed_friction_run
+from jaxca.twin.gravity import soft_crest_mm
+from jaxca.twin.friction import relaxed_friction_run
 from jaxca.rules import FRICTION, MOORE
 from jaxca.rules.friction import STOCHASTIC_FRICTION
 

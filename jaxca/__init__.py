@@ -16,7 +16,7 @@ Modules follow the paper ("Analysis of granular flow by cellular automata"):
 * :mod:`jaxca.scenes` -- the pipe-lift cylinder (Fig. 9) and the hourglass
   (Figs. 2, 3);
 * :mod:`jaxca.metrics` -- crest width, height and profile (Table 5);
-* :mod:`jaxca.relax` -- the mean-field (expected-flux) relaxation, soft crest metrics;
+* :mod:`jaxca.twin.gravity` -- the mean-field (expected-flux) relaxation, soft crest metrics;
 * :mod:`jaxca.reference` -- a slow NumPy reference used by the tests;
 * :mod:`jaxca.baseline` -- batched NumPy implementations, the bench's baselines;
 * :mod:`jaxca.bench` -- the benchmark harness (``python -m jaxca bench``).

@@ -9,7 +9,7 @@ seeds and with jaxca).
 They are also independent implementations for the tests:
 
 * :func:`moore_step` follows Table 2 with the packed backend's coin
-  convention (:mod:`jaxca.packed`), so from the same coins it must equal a
+  convention (:mod:`jaxca.engine.packed`), so from the same coins it must equal a
   packed step bit for bit;
 * :func:`friction_step` is the friction rule (:mod:`jaxca.rules.friction`,
   :mod:`jaxca.forces`) written again in NumPy, row by row, from the same

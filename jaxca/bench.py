@@ -9,10 +9,10 @@ measured in the same run:
   batched NumPy implementations of :mod:`jaxca.baseline` on the same
   ensemble, the same initial grains and the same number of steps.
 * **3D**: the Moore rule on a cubic lattice (:mod:`jaxca.rules.moore3d`)
-  and the 3D friction rule (:mod:`jaxca.rules.friction3d`, at the measured
+  and the 3D friction rule (``FRICTION3D`` of :mod:`jaxca.rules.friction`, at the measured
   mu) on the 3D rice pipe (14 x 49 x 49 cells) against
   :func:`jaxca.baseline.moore3d_step` and :func:`jaxca.baseline.friction3d_step`.
-* **Relaxed model** (:mod:`jaxca.relax_friction`): forward and gradient
+* **Relaxed model** (:mod:`jaxca.twin.friction`): forward and gradient
   cost per step.
 * **Compute only what is needed**: the wall term's and the force pass's
   cost, settling detection (steps run against steps needed) and the domain
@@ -44,8 +44,8 @@ import numpy as np
 from jaxca import baseline, engine, metrics, scenes
 from jaxca.engine import packed
 from jaxca.paper import CREST_MM, MEASURED_MU
-from jaxca.relax import soft_crest_mm
-from jaxca.relax_friction import relaxed_friction_run
+from jaxca.twin.gravity import soft_crest_mm
+from jaxca.twin.friction import relaxed_friction_run
 from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),

@@ -10,9 +10,9 @@ import time
 import numpy as np
 
 from jaxca import metrics, scenes
-from jaxca.engine import simulate
-from jaxca.rules import RULES, get_rule
+from jaxca.engine import simulate, trajectory
 from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.rules import RULES, get_rule
 from jaxca.rules.friction import check_mu
 from jaxca.tilt import onset_angle
 
@@ -295,7 +295,7 @@ def run_simulate(args) -> dict:
         out["relief_cells"] = metrics.summary(metrics.relief_cells(region))
         out["flank_angle_deg"] = metrics.summary(metrics.flank_angle_deg(region))
     if args.plot:
-        from jaxca.plotting import plot_heap3d, plot_result
+        from jaxca.plotting import plot_heap3d, plot_result  # matplotlib, deferred to the runs that draw
 
         if scene.ndim == 3:
             plot_heap3d(res.occ[0], args.plot, title=f"{scene.name}, {rule.name} rule, member 0")
@@ -304,8 +304,7 @@ def run_simulate(args) -> dict:
                         target=CREST_MM if scene.name == "cylinder" else None)
         out["plot"] = args.plot
     if args.animate:
-        from jaxca.engine import trajectory
-        from jaxca.plotting import animate
+        from jaxca.plotting import animate  # matplotlib, deferred to the runs that draw
 
         frames = trajectory(scene, rule, seed=args.seed, params=params, max_steps=args.max_steps,
                             every=args.animate_every)

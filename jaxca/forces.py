@@ -65,7 +65,7 @@ and it is not handed down (``docs/friction-model.md`` section 6a).
 **One pass for the exact rule and the relaxed twin.**  :func:`force_layers`
 is written on *mask arithmetic*: a mask is either bool (the exact rule:
 ``mask(m, a) = where(m, a, 0)``, ``m & n``) or a probability (the
-soft-probability twin of :mod:`jaxca.relax_friction`: ``m * a``, ``m * n``),
+soft-probability twin of :mod:`jaxca.twin.friction`: ``m * a``, ``m * n``),
 and the Lindley recursion is passed in (the exact reset walk
 :func:`lindley`, or the twin's pass-through walk with its hand-written
 gradient).  On bool masks every product it forms is the exact pass's value
@@ -265,7 +265,10 @@ def _layer(carry, x, *, mu_wall, w_n, w_h, k, lindley_fn, fused):
     grain, bb, mu, below_open, side_solid = x
     n_axes = grain.ndim
     dirs = directions(n_axes)
-    nb = neighbour
+    # The 2D twin shifts rows by concatenation, as it did before it shared this pass: XLA fuses the
+    # two forms differently, and this keeps the twin's float32 results bit for bit (the exact rule's
+    # bool masks are the same either way).
+    nb = neighbour if n_axes > 1 else (lambda a, d, fill: _shift_x(a, d[0], fill))
     rho = functools.reduce(both, [bb] + [nb(bb, d, True) for d in around(n_axes)])
     lam = but_not(bb, rho)  # lies on B
     m = both(grain, rho)  # a resting grain

@@ -126,6 +126,10 @@ def crest_loss(width_mm, height_mm, target_mm, weights=(1.0, 1.0)):
     :class:`calibrate.targets.Target`; the bench reads the measured crest
     (:data:`jaxca.paper.CREST_MM`).
     """
+    if not isinstance(width_mm, jax.Array):
+        width_mm = np.asarray(width_mm, float)
+    if not isinstance(height_mm, jax.Array):
+        height_mm = np.asarray(height_mm, float)
     ew = (width_mm - target_mm[0]) / target_mm[0]
     eh = (height_mm - target_mm[1]) / target_mm[1]
     return weights[0] * ew**2 + weights[1] * eh**2
@@ -273,7 +277,7 @@ def crest3d(occ) -> dict:
     mean = d.mean(axis=-1)
     aniso = (d.max(axis=-1) - d.min(axis=-1)) / np.where(mean > 0, mean, 1.0)
     width = summary(w)
-    return {"width_mm": width, "height_mm": summary(h), "anisotropy": summary(aniso), "diameter_mm": width}
+    return {"width_mm": width, "height_mm": summary(h), "anisotropy": summary(aniso), "diameter_mm": dict(width)}
 
 
 def radial_profile_mm(occ, centre=None, bin_cells: float = 1.0):

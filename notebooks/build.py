@@ -255,8 +255,9 @@ mu, so you can see whether a method finds it; `FULL = True` fits the rice pipe t
 measured 155 x 30 mm."""),
     code(SETUP),
     code('''
-from calibrate.exact import crest_at, default_scene, small_scene
-from calibrate.fit import grid_fit, plot_fit, relaxed_fit
+from calibrate.judge import crest_at, default_scene, small_scene
+from calibrate.fit import grid_fit, relaxed_fit
+from calibrate.plots import plot_fit
 from calibrate.targets import EXPERIMENT, Target
 
 if FULL:

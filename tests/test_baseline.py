@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calibrate.exact import small_scene
+from calibrate.judge import small_scene
 from jaxca import baseline, engine, scenes
 from jaxca.rules import FRICTION
 

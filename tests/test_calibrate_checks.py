@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from calibrate import landscape
-from calibrate.exact import small_scene
-from calibrate.gradcheck import gradient_check, table
+from calibrate.judge import small_scene
+from calibrate.estimators.gradcheck import gradient_check, table
 from calibrate.targets import Target
 
 SMALL = small_scene()

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from calibrate.cli import main
-from calibrate.exact import crest_at, small_scene
-from calibrate.fit import grid_fit, loss
+from calibrate.judge import crest_at, small_scene
+from calibrate.fit import grid_fit
+from calibrate.loss import loss
 from calibrate.targets import Target
 
 SMALL = small_scene()
@@ -111,7 +112,8 @@ def test_relaxed_fit_improves_the_exact_loss_and_resume_equals_an_uninterrupted_
 
 
 def test_cma_baseline_explores_and_beats_its_start():
-    from calibrate.fit import cma_fit, loss
+    from calibrate.fit import cma_fit
+    from calibrate.loss import loss
 
     target = Target(150.0, 30.0, 1.0, 0.0)  # far wider than the small pile at the measured mu
     r = cma_fit(target, names=("mu_floor",), iters=3, popsize=4, seeds=8, validate_seeds=16, scene=SMALL,

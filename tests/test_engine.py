@@ -146,3 +146,17 @@ def test_bit_layout_fits_words():
     planes, _, prio = engine.bit_layout(2, (0,) + (1,) * 4 + (2,) * 4)
     assert planes == 4
     assert all(p[1] + p[2] <= 32 for p in prio if p is not None)
+
+
+@pytest.mark.parametrize("lift_speed", [0.13, 0.5])
+def test_trajectory_stops_where_simulate_does(lift_speed):
+    """trajectory() is member `member` of simulate(): the same frames' end state and the same step count."""
+    scene = scenes.cylinder(width=9, height=6, lift_speed=lift_speed)
+    res = simulate(scene, MOORE, seeds=3, seed=5, max_steps=400)
+    for member in range(3):
+        frames = engine.trajectory(scene, MOORE, seed=5, member=member, max_steps=400)
+        np.testing.assert_array_equal(frames[-1], res.occ[member])
+    # Every frame moved a grain, and the first one is the initial state.
+    np.testing.assert_array_equal(frames[0], scene.init)
+    assert all(not np.array_equal(a, b) for a, b in zip(frames, frames[1:]))
+    assert res.all_settled and res.mass_conserved

@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxca import metrics, relax, scenes, simulate
+from jaxca import metrics, scenes, simulate
+from jaxca.twin import gravity as relax
 from jaxca.engine import State, make_step
 from jaxca.rules import MOORE
 

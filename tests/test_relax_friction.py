@@ -4,12 +4,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calibrate.exact import default_scene
-from calibrate.relaxed import _estimator, relaxed_gradient
-from calibrate.score import score_gradient
-from jaxca import relax, scenes
+from calibrate.judge import default_scene
+from calibrate.estimators.relaxed import _estimator, relaxed_gradient
+from calibrate.estimators.score import score_gradient
+from jaxca import scenes
+from jaxca.twin import gravity as relax
 from jaxca.engine import State, make_step
-from jaxca.relax_friction import relaxed_friction_run, relaxed_friction_step
+from jaxca.twin.friction import relaxed_friction_run, relaxed_friction_step
 from jaxca.rules import FRICTION, MOORE
 
 NZ, NX = 8, 16
@@ -89,7 +90,7 @@ def test_relaxed_cylinder_run_conserves_mass_and_narrows_with_mu_floor():
 
 def test_gradients_finite_under_debug_nans_and_no_recompile():
     """No NaN or inf in either estimator at tau in {1, 0.1, 0.01, 0.001}; mu and tau never recompile."""
-    from calibrate.score import _estimator as score_estimator
+    from calibrate.estimators.score import _estimator as score_estimator
 
     fn = _estimator(SCENE, 60, False)
     sfn = score_estimator(SCENE, 60)
@@ -140,7 +141,7 @@ def test_detached_gradient_is_finite_and_differs():
 
 def test_hand_written_scan_gradients_equal_autodiff():
     """The custom reverse-mode rules of the row recursions give autodiff's gradients (ties of max included)."""
-    from jaxca import relax_friction as rf
+    from jaxca.twin import friction as rf
 
     rng = np.random.default_rng(4)
     for shape in [(9,), (4, 11)]:

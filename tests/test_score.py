@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calibrate.exact import crest_at, default_scene, small_scene
-from calibrate.score import score_gradient
+from calibrate.judge import crest_at, default_scene, small_scene
+from calibrate.estimators.score import score_gradient
 from calibrate.targets import Target
 from jaxca import metrics, simulate
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params

@@ -11,7 +11,7 @@ import json
 import os
 import time
 
-from calibrate.exact import default_scene
+from calibrate.judge import default_scene
 from jaxca import FRICTION, metrics, plotting, scenes, simulate
 from jaxca.rules import FRICTION3D
 from jaxca.paper import CREST_MM, MEASURED_MU, SIM_II_MM

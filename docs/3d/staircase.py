@@ -7,7 +7,7 @@ per value (common random numbers); writes ``docs/3d/staircase.json``.
 import json
 import os
 
-from calibrate.exact import crest_at, default_scene
+from calibrate.judge import crest_at, default_scene
 
 MU_GRAIN = [0.50, 0.52, 0.54, 0.56, 0.60, 0.65]
 

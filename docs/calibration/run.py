@@ -11,7 +11,7 @@ import os
 import sys
 
 from calibrate.cli import main
-from calibrate.exact import crest_at
+from calibrate.judge import crest_at
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -65,8 +65,8 @@ class GravityRule(abc.ABC):
 
         The engine draws them in a plane of their own after all others
         (``Context.extra``), so every other field's bits are unchanged.  A
-        rule that needs them overrides this (the stochastic friction rules
-        declare it as a field).
+        rule that needs them overrides this (the friction rule with
+        ``decide="random"``: 16 bits per horizontal axis).
         """
         return 0
 

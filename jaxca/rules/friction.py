@@ -43,7 +43,7 @@ the old state:
 
 **How a slide is decided** (the field ``decide``): ``"threshold"`` is the
 paper's deterministic Eq. 1 above (:func:`_sliding_bodies`); ``"random"``
-is the score-function twin used by :mod:`calibrate.score`: each pushed
+is the score-function twin used by :mod:`calibrate.estimators.score`: each pushed
 chain's body slides with probability sigmoid(E / tau), E its largest
 end-part excess over friction (:func:`_random_bodies`), on a 16-bit uniform
 per cell and axis (the low 16 bits of the extra plane for x, the high 16
@@ -472,7 +472,7 @@ FRICTION = FrictionRule.build("friction", MOORE)
 """The paper's friction rule on a 2D lattice: moves 1-3 Moore, 4 slide +x, 5 slide -x; ranks 0, 1, 1, 2, 2."""
 
 STOCHASTIC_FRICTION = FrictionRule.build("friction-stochastic", MOORE, "random")
-""":data:`FRICTION` with random slide decisions (16 extra bits per cell), for :mod:`calibrate.score`."""
+""":data:`FRICTION` with random slide decisions (16 extra bits per cell), for :mod:`calibrate.estimators.score`."""
 
 FRICTION3D = FrictionRule.build("friction3d", MOORE3D)
 """The friction rule on a cubic lattice: moves 1-9 3D Moore, 10-13 slides +x, -x, +y, -y (rank 3)."""

@@ -2,9 +2,9 @@
 
 The lattice stays binary and exact; only the friction decisions are random:
 each pushed chain's body slides with probability sigmoid(E / tau)
-(:class:`jaxca.rules.friction.StochasticFrictionRule` in 2D, its 3D form
-:class:`jaxca.rules.friction3d.StochasticFriction3DRule` on a 3D scene,
-where the width is the mean deposit diameter).  For the ensemble
+(``STOCHASTIC_FRICTION`` in 2D and ``STOCHASTIC_FRICTION3D`` on a 3D
+scene, :class:`jaxca.rules.friction.FrictionRule` with ``decide="random"``;
+in 3D the width is the mean deposit diameter).  For the ensemble
 means W = E[w], H = E[h] of the crest width and height after ``steps``
 steps, the score-function identity gives, per coefficient theta::
 

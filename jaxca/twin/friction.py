@@ -13,7 +13,7 @@ deterministic moves (``tests/test_relax_friction.py`` checks one step
 against the exact step on random binary configurations without random
 ties).  ``docs/relaxation.md`` derives each line; in order:
 
-1. **Gravity** -- :func:`jaxca.relax.moore_flux` (Table 2 as expected
+1. **Gravity** -- :func:`jaxca.twin.gravity.moore_flux` (Table 2 as expected
    fluxes, acceptance shares of the exact priority).
 2. **Soft force pass** (:func:`soft_forces`) -- the exact rule's force pass
    (:func:`jaxca.forces.force_layers`, the same code) with the boolean masks
@@ -63,7 +63,7 @@ import numpy as np
 
 from jaxca.forces import PUSH_K, _shift_x, below, contact_mu, force_layers, step_slopes
 from jaxca.lattice import neighbour, scan_x
-from jaxca.relax import moore_flux
+from jaxca.twin.gravity import moore_flux
 from jaxca.rules.friction import CARRY_TOL
 
 

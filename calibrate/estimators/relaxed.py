@@ -1,8 +1,8 @@
 """The relaxed-model gradient of the crest loss (the mean-field estimator).
 
 The state is an occupancy probability and every friction decision a
-sigmoid of temperature tau (:mod:`jaxca.relax_friction`).  After ``steps``
-relaxed steps the soft crest (:func:`jaxca.relax.soft_crest_mm`: the
+sigmoid of temperature tau (:mod:`jaxca.twin.friction`).  After ``steps``
+relaxed steps the soft crest (:func:`jaxca.twin.gravity.soft_crest_mm`: the
 expected footprint count and a softmax column maximum) gives the loss of
 :func:`calibrate.loss.loss`, and ``jax.vjp`` through the checkpointed
 ``lax.scan`` gives its gradient.  One deterministic run per evaluation, no
@@ -30,8 +30,8 @@ import jax.numpy as jnp
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.engine import resolve_params
-from jaxca.relax import soft_crest_mm
-from jaxca.relax_friction import check_relaxable, relaxed_friction_run
+from jaxca.twin.gravity import soft_crest_mm
+from jaxca.twin.friction import check_relaxable, relaxed_friction_run
 from jaxca.rules.friction import STOCHASTIC_FRICTION
 
 

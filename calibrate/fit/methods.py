@@ -6,13 +6,13 @@ Loss (relative errors, paper Table 3 target by default; :mod:`calibrate.loss`)::
 
 with W, H the crest width and height in mm.
 
-Methods (the loops live in :mod:`calibrate.loops`, the figures in
+Methods (the loops live in :mod:`calibrate.fit.loops`, the figures in
 :mod:`calibrate.plots`):
 
 * ``relaxed`` (default) -- optax Adam on the relaxed model's Jacobian applied
-  to the exact CA's residual (:func:`relaxed_fit`, :mod:`calibrate.relaxed`);
+  to the exact CA's residual (:func:`relaxed_fit`, :mod:`calibrate.estimators.relaxed`);
 * ``score`` -- optax Adam on the score-function gradient of
-  :mod:`calibrate.score` (the exact lattice with random friction decisions
+  :mod:`calibrate.estimators.score` (the exact lattice with random friction decisions
   at temperature tau, annealed), coefficients bounded by a sigmoid, the
   gradient clipped, the state checkpointed for ``--resume``;
 * ``grid`` -- the gradient-free baseline: evaluate the exact CA on a grid of
@@ -33,20 +33,18 @@ import time
 
 import numpy as np
 
-from calibrate.exact import crest_at, default_scene
-from calibrate.loops import BOUNDS, TraceRow, adam_loop, ask_tell_loop, from_mu, saved_iterations, to_mu
+from calibrate.judge import crest_at, default_scene
+from calibrate.fit.loops import BOUNDS, adam_loop, ask_tell_loop, from_mu, saved_iterations, to_mu
 from calibrate.loss import loss
-from calibrate.plots import plot_fit, plot_landscape  # re-exported: notebooks and docs import them from here
-from calibrate.relaxed import relaxed_gradient
-from calibrate.result import FitResult
-from calibrate.score import score_gradient
+from calibrate.estimators.relaxed import relaxed_gradient
+from calibrate.fit.result import FitResult
+from calibrate.estimators.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.lattice import CELL_MM
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.friction import check_mu
 
-__all__ = ["BOUNDS", "FitResult", "TraceRow", "cma_fit", "grid_fit", "loss", "plot_fit", "plot_landscape",
-           "reachability_warning", "relaxed_fit", "score_fit", "validate"]
+__all__ = ["cma_fit", "grid_fit", "reachability_warning", "relaxed_fit", "score_fit", "validate"]
 
 MU_NAMES = ("mu_grain", "mu_floor", "mu_wall")
 
@@ -180,7 +178,7 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
       points: grid points per coefficient per round.
       seeds: ensemble size per grid point during the search.
       validate_seeds: ensemble size of the final exact check (fresh seeds).
-      scene: the cylinder scene (default :func:`calibrate.exact.default_scene`).
+      scene: the cylinder scene (default :func:`calibrate.judge.default_scene`).
     """
     names, base = _start(names, start, bounded=False)
     _check_ints({"points": 2}, points=points, rounds=rounds, seeds=seeds, validate_seeds=validate_seeds)
@@ -213,7 +211,7 @@ def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, star
     """Gradient-free baseline: CMA-ES (the ``cma`` package) on the exact-CA loss.
 
     The search runs on the sigmoid-bounded coordinates of
-    :func:`calibrate.loops.to_mu` (step size ``sigma`` there, about a quarter
+    :func:`calibrate.fit.loops.to_mu` (step size ``sigma`` there, about a quarter
     of the useful range of theta, -4 to 4: the loss has plateaus, and with
     sigma = 0.3 a first run never left the measured mu's plateau); each
     generation's ``popsize`` candidates are one compiled exact ensemble of
@@ -251,9 +249,9 @@ def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, star
 def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=10, seeds=64,
               lr=0.1, tau=(0.05, 0.01), steps=150, validate_seeds=256, seed=0, scene=None, checkpoint=None,
               resume=False, progress=True) -> FitResult:
-    """Gradient fit with the score-function estimator (:mod:`calibrate.score`) and optax Adam.
+    """Gradient fit with the score-function estimator (:mod:`calibrate.estimators.score`) and optax Adam.
 
-    See :func:`calibrate.loops.adam_loop` for the loop (bounds, clipping,
+    See :func:`calibrate.fit.loops.adam_loop` for the loop (bounds, clipping,
     tau annealing, checkpoint and ``resume``).  Each iteration is one
     stochastic ensemble of ``seeds`` members over a fixed horizon of ``steps``.
     """
@@ -279,9 +277,9 @@ def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, st
 def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=20, lr=0.1,
                 tau=(0.5, 0.5), steps=150, residual="exact", check_seeds=32, validate_seeds=256, seed=0,
                 scene=None, checkpoint=None, resume=False, progress=True) -> FitResult:
-    """Gradient fit through the relaxed model (:mod:`calibrate.relaxed`) with optax Adam.
+    """Gradient fit through the relaxed model (:mod:`calibrate.estimators.relaxed`) with optax Adam.
 
-    Each iteration (loop: :func:`calibrate.loops.adam_loop`, with bounds,
+    Each iteration (loop: :func:`calibrate.fit.loops.adam_loop`, with bounds,
     clipping, tau annealing, checkpoint and ``resume``) takes the Jacobian
     d(width, height)/d(mu) of the relaxed crest from ``jax.vjp`` through one
     deterministic relaxed run.  With ``residual="exact"`` (default) the

@@ -9,10 +9,10 @@ of the loss of the ensemble-mean crest (:func:`calibrate.loss.loss`, target
   error comes from the members' paired differences (delta method:
   ``dL ~ L_W dW + L_H dH`` per member);
 * ``relaxed``: ``jax.grad`` of the relaxed model's own loss
-  (:func:`calibrate.relaxed.relaxed_gradient`, deterministic);
+  (:func:`calibrate.estimators.relaxed.relaxed_gradient`, deterministic);
 * ``relaxed_exact_residual``: the relaxed Jacobian applied to the exact
   crest's residual, the gradient :func:`calibrate.fit.relaxed_fit` uses;
-* ``score``: the score-function estimator (:mod:`calibrate.score`),
+* ``score``: the score-function estimator (:mod:`calibrate.estimators.score`),
   ``seeds`` members split into ``batches`` for its standard error.
 
 ``python -m calibrate gradcheck [--seeds 1024] [--json] [--out DIR]``
@@ -26,10 +26,10 @@ import time
 import jax
 import numpy as np
 
-from calibrate.exact import crest_at, default_scene
+from calibrate.judge import crest_at, default_scene
 from calibrate.loss import loss
-from calibrate.relaxed import relaxed_gradient
-from calibrate.score import score_gradient
+from calibrate.estimators.relaxed import relaxed_gradient
+from calibrate.estimators.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.paper import MEASURED_MU
 

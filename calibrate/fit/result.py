@@ -18,7 +18,7 @@ class FitResult:
     members: int  # ensemble members run, the validation included
     wall_s: float
     grid: dict  # names, and for the grid method the first round's axes, loss and crests
-    trajectory: tuple = ()  # calibrate.loops.TraceRow per iteration
+    trajectory: tuple = ()  # calibrate.fit.loops.TraceRow per iteration
     checks: list | None = None  # relaxed with the exact residual: the exact crest at each iterate
     iteration_wall_s: list | None = None  # cumulative wall time at the end of each iteration
 

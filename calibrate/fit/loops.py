@@ -11,7 +11,7 @@
   best point so far.
 
 Both record one :class:`TraceRow` per iteration; :mod:`calibrate.fit` turns
-them into a :class:`calibrate.result.FitResult`.
+them into a :class:`calibrate.fit.result.FitResult`.
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from calibrate.exact import crest_at
+from calibrate.judge import crest_at
 from calibrate.loss import loss
 
 BOUNDS = {"mu_grain": (0.1, 1.5), "mu_floor": (0.1, 1.5), "mu_wall": (0.1, 1.5)}
@@ -216,7 +216,7 @@ def ask_tell_loop(ask: Callable, tell: Callable, rounds, names, *, target, seeds
     ``ask(r) -> (candidates, x)``: the round's coefficient dicts (every
     coefficient) and whatever ``tell`` needs back; ``tell(r, x, losses, ev,
     best)`` with the candidates' losses (inf at the domain edge), the exact
-    ensemble's crests ``ev`` (:func:`calibrate.exact.crest_at`) and the best
+    ensemble's crests ``ev`` (:func:`calibrate.judge.crest_at`) and the best
     :class:`TraceRow` so far.  A tie keeps the later point.
     """
     t0 = time.perf_counter()
