@@ -17,6 +17,7 @@ from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
 from jaxca.cli import OneLineParser, run_main
 from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.rules.friction import check_disorder
 
 
 def _common_flags(sp, out_help):
@@ -56,6 +57,10 @@ def build_parser():
                    " 5 with --dim 3)")
     f.add_argument("--popsize", type=int, default=8, help="cma: candidates per generation")
     f.add_argument("--sigma", type=float, default=1.0, help="cma: initial step size in sigmoid-bounded units")
+    f.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
+                   help="grid, cma: fit the exact CA with quenched friction disorder of width SIGMA (each site's mu"
+                        " times exp(SIGMA xi - SIGMA^2/2)); not the CMA-ES step size, which is --sigma (default:"
+                        " none, the paper's rule)")
     f.add_argument("--iters", type=int, default=None, help="Adam steps (relaxed, default 20; score, default 10),"
                    " refinement rounds (grid, default 3) or generations (cma, default 8)")
     f.add_argument("--lr", type=float, default=0.1, help="relaxed, score: Adam learning rate (sigmoid-bounded units)")
@@ -208,6 +213,11 @@ def run_fit(args) -> dict:
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
+    if args.disorder is not None:
+        check_disorder(args.disorder)
+        if args.method not in ("grid", "cma"):
+            raise ValueError(f"--disorder works with --method grid or cma (the exact CA); the {args.method} method's"
+                             " twin has no disordered form yet")
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
     warning = reachability_warning(target, scene)
@@ -221,10 +231,11 @@ def run_fit(args) -> dict:
     if args.resume and args.method not in ("relaxed", "score"):
         raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
     if args.method == "grid":
-        res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds, **common)
+        res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds,
+                       disorder=args.disorder, **common)
     elif args.method == "cma":
         res = cma_fit(target, names, iters=args.iters or 8, popsize=args.popsize, sigma=args.sigma, seeds=args.seeds,
-                      **common)
+                      disorder=args.disorder, **common)
     elif args.method == "score":
         res = score_fit(target, names, iters=args.iters or 10, seeds=args.seeds, lr=args.lr,
                         tau=_tau(args, 0.05, 0.01), steps=args.steps, checkpoint=ck,

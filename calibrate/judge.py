@@ -9,7 +9,7 @@ candidate).
 from __future__ import annotations
 
 from jaxca import scenes
-from jaxca.rules import FRICTION, FRICTION3D
+from jaxca.rules import FRICTION, FRICTION3D, with_disorder
 from jaxca.paper import MEASURED_MU
 from jaxca.sweeps import ensemble_crests
 
@@ -43,12 +43,14 @@ def small_scene(dim: int = 2):
     return scenes.cylinder(11, 8, margin=24) if dim == 2 else scenes.cylinder3d(diameter=7, height=5, margin=7)
 
 
-def rule_for(scene):
-    """The exact friction rule of the scene's dimension: FRICTION (2D) or FRICTION3D."""
-    return FRICTION3D if scene.ndim == 3 else FRICTION
+def rule_for(scene, disorder: bool = False):
+    """The exact friction rule of the scene's dimension: FRICTION (2D) or FRICTION3D, or their disordered forms."""
+    rule = FRICTION3D if scene.ndim == 3 else FRICTION
+    return with_disorder(rule) if disorder else rule
 
 
-def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False, stop_at_edge=False):
+def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False, stop_at_edge=False,
+             disorder=None):
     """Exact crest for each of ``k`` parameter sets.
 
     Args:
@@ -60,6 +62,10 @@ def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=Fals
         deposit diameter.
       stop_at_edge: members whose grains reach the domain's edge stop
         holding the run up (the searches score them as no fit).
+      disorder: ``None`` for the paper's rule, or the quenched friction
+        disorder sigma of every set (the disordered rule,
+        :data:`jaxca.rules.FRICTION_DISORDER`); a set's own ``"disorder"``
+        entry overrides it.
 
     Returns:
       dict of arrays over the k sets: ``width_mm``, ``height_mm`` (means),
@@ -68,7 +74,9 @@ def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=Fals
       member), and ``steps``, ``wall_s``, ``members``.
     """
     scene = scene or default_scene()
-    rule = rule_for(scene)
-    params = {name: [float(m.get(name, MEASURED_MU[name])) for m in mus] for name in rule.param_names}
+    disordered = disorder is not None or any("disorder" in m for m in mus)
+    rule = rule_for(scene, disordered)
+    base = dict(MEASURED_MU, disorder=0.0 if disorder is None else float(disorder))
+    params = {name: [float(m.get(name, base[name])) for m in mus] for name in rule.param_names}
     return ensemble_crests(scene, rule, params, len(mus), seeds=seeds, seed=seed, max_steps=max_steps,
                            progress=progress, stop_at_edge=stop_at_edge)

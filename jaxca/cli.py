@@ -13,7 +13,7 @@ from jaxca import metrics, scenes
 from jaxca.engine import simulate, trajectory
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules import RULES, get_rule
-from jaxca.rules.friction import check_mu
+from jaxca.rules.friction import check_disorder, check_mu, with_disorder
 from jaxca.tilt import onset_angle
 
 
@@ -92,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"],
                    help="friction rule: grain-wall coefficient (not measured in the paper; used only where"
                         " the scene has walls)")
+    s.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
+                   help="friction rule: quenched friction disorder, each site's mu times exp(sigma xi - sigma^2/2),"
+                        " xi standard normal, drawn once per member and site (default: none, the paper's rule;"
+                        " 0 is the same rule bit for bit)")
     s.add_argument("--tilt-substrate", choices=("floor", "grain"), default=None,
                    help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
     s.add_argument("--tilt-layers", type=_pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
@@ -116,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="fixed mu_grain")
     w.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="fixed mu_floor")
     w.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"], help="fixed mu_wall")
+    w.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
+                   help="fixed quenched friction disorder sigma (default: none, the paper's rule); sweep it with"
+                        " --param disorder=START:STOP:NUM")
     w.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells")
     w.add_argument("--height-cells", type=_pos_int, default=14, help="cylinder block height, cells")
     w.add_argument("--max-steps", type=_nonneg_int, default=3000, help="step cap")
@@ -164,6 +171,9 @@ def run_sweep(args) -> dict:
     specs = [_parse_range(t) for t in (args.param or ["mu_floor=0.1:1.2:12", "mu_grain=0.3:1.5:13"])]
     fixed = _mu(args)
     rule = get_rule("friction")
+    if args.disorder is not None or any(name == "disorder" for name, _ in specs):
+        rule = with_disorder(rule)
+        fixed["disorder"] = 0.0 if args.disorder is None else _disorder(args.disorder)
     scene = scenes.cylinder(args.width_cells, args.height_cells, margin=3 * args.height_cells)
     results = []
     for name, values in specs:
@@ -171,13 +181,13 @@ def run_sweep(args) -> dict:
             raise ValueError(f"unknown parameter {name!r}; choose from {rule.param_names}")
         if name == "mu_wall" and not scene.has_solid:
             raise ValueError("mu_wall has no effect on the cylinder: it has no walls once the pipe is lifted")
-        check_mu(name, values)
+        rule.check_param(name, values)
         if not args.quiet:
             print(f"sweeping {name} over {len(values)} values x {args.seeds} seeds", file=sys.stderr)
         results.append(sweep(scene, rule, name, values, seeds=args.seeds, seed=args.seed,
                              fixed={k: v for k, v in fixed.items() if k != name}, max_steps=args.max_steps,
                              progress=not args.quiet))
-    out = {"scene": "cylinder", "rule": "friction", "fixed": fixed, "sweeps": results}
+    out = {"scene": "cylinder", "rule": rule.name, "fixed": fixed, "sweeps": results}
     if args.plot:
         plot_sweeps(results, args.plot, measured={k: MEASURED_MU[k] for k in ("mu_grain", "mu_floor")})
         out["plot"] = args.plot
@@ -215,6 +225,8 @@ def _check_flags(args):
                 raise ValueError(f"--{f.replace('_', '-')} applies to the {scene} scene, not {args.scene}")
     if args.scene == "tilt" and args.plot:
         raise ValueError("--plot is not available for the tilt scene (its result is one angle)")
+    if args.scene == "tilt" and args.disorder is not None:
+        raise ValueError("--disorder is not available for the tilt scene (it measures one mu's onset angle)")
 
 
 def _make_scene(args):
@@ -229,6 +241,15 @@ def _make_scene(args):
         # The 3D friction rule has no run-out bound: the calibration's floor of 17 cells around the pipe.
         return scenes.cylinder3d(margin=17 if args.rule in ("friction", "friction3d") else None)
     return scenes.hourglass()
+
+
+def _disorder(sigma) -> float:
+    """``--disorder`` checked: finite and in [0, MAX_DISORDER] (one-line error)."""
+    try:
+        check_disorder(sigma)
+    except ValueError as e:
+        raise ValueError(f"--{e}") from None
+    return float(sigma)
 
 
 def _mu(args) -> dict:
@@ -266,7 +287,11 @@ def run_simulate(args) -> dict:
     scene = _make_scene(args)
     rule = get_rule({"moore": "moore3d", "friction": "friction3d"}.get(args.rule, args.rule)
                     if scene.ndim == 3 else args.rule)
-    params = _mu(args) if rule.name in ("friction", "friction3d") else None
+    if args.disorder is not None:
+        rule = with_disorder(rule)
+    params = _mu(args) if "mu_grain" in rule.param_names else None
+    if args.disorder is not None:
+        params["disorder"] = _disorder(args.disorder)
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
                    params=params, progress=not args.quiet, backend=args.backend)

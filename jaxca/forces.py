@@ -236,13 +236,17 @@ def step_slopes(blocked, grain_below, blocked_below):
 
 
 # ---------------------------------------------------------------- the pass
-def contact_mu(below_solid, mu_grain, mu_floor, dtype):
+def contact_mu(below_solid, mu_grain, mu_floor, dtype, factor=None):
     """mu of each cell's contact with the cell below: mu_floor on a solid (or the floor), else mu_grain.
 
     The one place a cell's friction coefficient is read (glued cells count
-    as grains: pass ``below_solid & ~below_glued``).
+    as grains: pass ``below_solid & ~below_glued``).  ``factor``, float
+    of the lattice's shape or ``None``, scales each site's coefficient: the
+    quenched friction disorder of :func:`jaxca.rules.friction.disorder_factor`
+    (a factor of exactly 1 leaves every bit unchanged).
     """
-    return jnp.where(below_solid, mu_floor, mu_grain).astype(dtype)
+    mu = jnp.where(below_solid, mu_floor, mu_grain).astype(dtype)
+    return mu if factor is None else mu * factor.astype(dtype)
 
 
 class Layers(NamedTuple):
@@ -416,6 +420,7 @@ def force_pass(
     weight=None,
     glued=None,
     k: float = PUSH_K,
+    mu_factor=None,
 ) -> Forces:
     """Loads and horizontal forces of a 2D or cubic lattice (module docstring).
 
@@ -431,6 +436,9 @@ def force_pass(
       glued: 2D only: bool solid cells that are glued grains (contact
         with mu_grain), or ``None``.
       k: half-grain geometry constant, static.
+      mu_factor: float of ``occ``'s shape, or ``None``: each site's factor
+        on its base contact's mu (quenched disorder; the wall contact keeps
+        ``mu_wall``).
     """
     n_axes = occ.ndim - 1
     if n_axes > 1 and (weight is not None or glued is not None):
@@ -443,7 +451,7 @@ def force_pass(
     below_blocked = below(occ | solid_, True)
     below_glued = below(glued_, False)
     below_grain = below(occ, False)
-    mu = contact_mu(below(solid_, True) & ~below_glued, mu_grain, mu_floor, dtype)
+    mu = contact_mu(below(solid_, True) & ~below_glued, mu_grain, mu_floor, dtype, mu_factor)
     f = force_layers(occ, below_blocked, mu, below_grain, solid, mu_wall if has_solid else None,
                      w_n=w_n, w_h=w_h, k=k, fused=n_axes > 1)
     slopes = step_slopes(occ | solid_, below_grain | below_glued, below_blocked)

@@ -160,3 +160,13 @@ def test_trajectory_stops_where_simulate_does(lift_speed):
     np.testing.assert_array_equal(frames[0], scene.init)
     assert all(not np.array_equal(a, b) for a, b in zip(frames, frames[1:]))
     assert res.all_settled and res.mass_conserved
+
+
+def test_a_run_of_many_chunks_compiles_its_runner_once():
+    """The first chunk's fresh loop carry is committed like the later chunks' (no second compilation)."""
+    scene = scenes.cylinder(9, 6, margin=7)
+    run = engine.dense_runner(scene, MOORE, True)  # a cache entry of its own (stop_at_edge)
+    res = simulate(scene, MOORE, seeds=3, max_steps=200, chunk=3, stop_at_edge=True)
+    assert res.steps > 6 and run._cache_size() == 1
+    engine.trajectory(scene, MOORE, every=2)
+    assert engine.dense_runner(scene, MOORE)._cache_size() == 1

@@ -42,7 +42,7 @@ from calibrate.estimators.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.lattice import CELL_MM
 from jaxca.paper import MEASURED_MU
-from jaxca.rules.friction import check_mu
+from jaxca.rules.friction import check_disorder, check_mu
 
 __all__ = ["cma_fit", "grid_fit", "reachability_warning", "relaxed_fit", "score_fit", "validate"]
 
@@ -76,13 +76,23 @@ def _check_adam(lr, tau):
         raise ValueError(f"lr must be finite and > 0, got {lr}")
 
 
-def _start(names, start, bounded=True):
-    """The fitted names and the starting coefficients (the paper's measured mu where ``start`` is silent)."""
+def _start(names, start, bounded=True, disorder=None):
+    """The fitted names and the starting coefficients (the paper's measured mu where ``start`` is silent).
+
+    With ``disorder`` (sigma), every point the fit judges runs the disordered
+    exact rule at that fixed sigma (:func:`calibrate.judge.crest_at`).
+    """
     names = tuple(names)
     _check_names(names)
+    unknown = sorted(set(start or {}) - set(MU_NAMES))
+    if unknown:
+        raise ValueError(f"start names {unknown}; a start gives only {list(MU_NAMES)} (the disorder is its own argument)")
     base = dict(MEASURED_MU, **(start or {}))
     for k, v in base.items():
         check_mu(k, v)
+    if disorder is not None:
+        check_disorder(disorder)
+        base["disorder"] = float(disorder)
     for n in names if bounded else ():
         lo, hi = BOUNDS[n]
         if not lo <= base[n] <= hi:
@@ -158,7 +168,8 @@ def _finish(method, mu, rows, times, *, target, validate_seeds, seed, scene, nam
     t = time.perf_counter()
     exact, final_loss = validate(mu, target, validate_seeds, seed, scene)
     return FitResult(
-        method=method, mu={n: float(mu[n]) for n in MU_NAMES}, exact=exact, loss=final_loss,
+        method=method, mu={n: float(mu[n]) for n in MU_NAMES + (("disorder",) if "disorder" in mu else ())},
+        exact=exact, loss=final_loss,
         loss_history=[r.loss for r in rows], iterations=iterations, simulator_calls=calls + 1,
         members=members + validate_seeds, wall_s=(times[-1] if times else 0.0) + time.perf_counter() - t,
         grid=grid or {"names": list(names), "axes": [], "loss": []}, trajectory=tuple(rows), checks=checks,
@@ -168,7 +179,7 @@ def _finish(method, mu, rows, times, *, target, validate_seeds, seed, scene, nam
 # ------------------------------------------------------------------ gradient-free: grid and CMA-ES
 
 def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, points=7, rounds=3,
-             seeds=32, validate_seeds=256, seed=0, scene=None, progress=True) -> FitResult:
+             seeds=32, validate_seeds=256, seed=0, scene=None, progress=True, disorder=None) -> FitResult:
     """Gradient-free fit on the exact CA: coarse grid, then ``rounds`` of refinement.
 
     Args:
@@ -179,8 +190,10 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
       seeds: ensemble size per grid point during the search.
       validate_seeds: ensemble size of the final exact check (fresh seeds).
       scene: the cylinder scene (default :func:`calibrate.judge.default_scene`).
+      disorder: ``None`` (the paper's rule) or a fixed quenched friction
+        disorder sigma of the exact CA (``mu`` then records it).
     """
-    names, base = _start(names, start, bounded=False)
+    names, base = _start(names, start, bounded=False, disorder=disorder)
     _check_ints({"points": 2}, points=points, rounds=rounds, seeds=seeds, validate_seeds=validate_seeds)
     box = {n: list(BOUNDS[n]) for n in names}
     record = {}
@@ -207,7 +220,7 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
 
 
 def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=8, popsize=8,
-            sigma=1.0, seeds=32, validate_seeds=256, seed=0, scene=None, progress=True) -> FitResult:
+            sigma=1.0, seeds=32, validate_seeds=256, seed=0, scene=None, progress=True, disorder=None) -> FitResult:
     """Gradient-free baseline: CMA-ES (the ``cma`` package) on the exact-CA loss.
 
     The search runs on the sigmoid-bounded coordinates of
@@ -217,12 +230,14 @@ def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, star
     generation's ``popsize`` candidates are one compiled exact ensemble of
     ``popsize x seeds`` members with common random numbers.  ``iters``
     generations, then the best candidate is validated like every fit.
+    ``sigma`` is CMA-ES's step size; ``disorder`` is the exact CA's
+    friction disorder width, as in :func:`grid_fit`.
     """
     try:
         import cma  # deferred: an optional extra
     except ImportError as e:
         raise ValueError("the CMA-ES baseline needs the 'cma' package: pip install 'jaxca[baseline]'") from e
-    names, base = _start(names, start)
+    names, base = _start(names, start, disorder=disorder)
     _check_ints({"seeds": 2}, iters=iters, popsize=popsize, seeds=seeds, validate_seeds=validate_seeds)
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be finite and > 0, got {sigma}")

@@ -68,3 +68,20 @@ def place(arrays, n, devices):
         a = pad_members(a, n_to)
         out.append(jax.device_put(a, sharding if sharding is not None else devs[0]))
     return out
+
+
+def commit_like(arrays, ref):
+    """Commit ``arrays`` to ``ref``'s devices, as a compiled call's outputs are.
+
+    A chunk runner's first call gets its loop carry (step count, per-member
+    flags) freshly made, uncommitted; every later call gets the previous
+    call's outputs, committed to the members' devices.  Without this the
+    runner would compile twice, once per kind of input.  Per-member arrays
+    (leading axis the size of ``ref``'s) follow ``ref``'s sharding; the
+    others are replicated over its devices.
+    """
+    sharding = ref.sharding
+    if not isinstance(sharding, jax.sharding.NamedSharding):
+        return [jax.device_put(a, sharding) for a in arrays]
+    replicated = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+    return [jax.device_put(a, sharding if a.ndim and a.shape[0] == ref.shape[0] else replicated) for a in arrays]

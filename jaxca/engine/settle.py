@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxca.engine.devices import commit_like
 from jaxca.engine.step import State, make_step
 from jaxca.lattice import side_edge_mask
 from jaxca.rules.base import GravityRule
@@ -123,6 +124,7 @@ def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None):
     after every call (:func:`jaxca.engine.trajectory` takes its frames
     there).  With ``progress`` the step count is printed to stderr.
     """
+    carry = tuple(commit_like(carry, carry[0]))  # one compilation for the first and later chunks
     active = True
     while active and int(carry[1]) < max_steps:
         stop = min(int(carry[1]) + chunk, int(max_steps))

@@ -23,8 +23,10 @@ into fields by :func:`bit_layout`: first the grain's own coin
 that shares its rank with another move.  A tie of two 15-bit priorities
 (probability 2**-15 per contested cell) goes to the lower move index; that
 is the only bias in the tie-break.  A rule with ``extra_bits > 0`` gets a
-plane of its own after all others.  A run is therefore a pure function of
-its key.
+plane of its own after all others.  A rule with ``site_bits`` gets one more
+uint32 per cell that does not depend on the step, drawn from
+``fold_in(k, SITE_TAG)`` (:func:`site_bits`): quenched per-site disorder.
+A run is therefore a pure function of its key.
 
 The pure step is ``step(state, key, params) -> state`` from
 :func:`make_step`, on one lattice ``occ`` bool ``(nz, nx[, ny])``; running
@@ -52,6 +54,15 @@ class State(NamedTuple):
 
 PRIO_BITS = 15
 """Width of one acceptance-priority field."""
+
+
+SITE_TAG = 0xFFFFFFFF
+"""``fold_in`` data of the quenched site bits: never a step count (steps are int32, below 2**31)."""
+
+
+def site_bits(key, shape):
+    """The quenched random bits of one member: uint32 ``shape``, the same at every step of its run."""
+    return jax.random.bits(jax.random.fold_in(key, SITE_TAG), shape, jnp.uint32)
 
 
 def step_bits(key, t, shape, planes):
@@ -182,8 +193,9 @@ def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
         solid = solid_at(t, params)
         blocked = occ if solid is None else occ | solid
         extra = None if extra_spec is None else bit_field(bits, extra_spec)
+        site = site_bits(key, occ.shape) if rule.site_bits else None
         ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued,
-                      extra)
+                      extra, site)
         choice, aux = rule.propose(ctx)
         prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
         movers = rule.followers(ctx, aux, accept(choice, rule.moves, rule.ranks, prio))

@@ -18,7 +18,7 @@ Every rule exposes
   above the floor can travel sideways, or ``None`` if unbounded.
 """
 from jaxca.rules.base import GravityRule
-from jaxca.rules.friction import FRICTION, FRICTION3D
+from jaxca.rules.friction import FRICTION, FRICTION3D, FRICTION3D_DISORDER, FRICTION_DISORDER, with_disorder
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
 from jaxca.rules.neumann import NEUMANN
@@ -34,4 +34,5 @@ def get_rule(name: str) -> GravityRule:
         raise ValueError(f"unknown rule {name!r}; choose from {sorted(RULES)}") from None
 
 
-__all__ = ["FRICTION", "FRICTION3D", "GravityRule", "MOORE", "MOORE3D", "NEUMANN", "RULES", "get_rule"]
+__all__ = ["FRICTION", "FRICTION3D", "FRICTION3D_DISORDER", "FRICTION_DISORDER", "GravityRule", "MOORE", "MOORE3D",
+           "NEUMANN", "RULES", "get_rule", "with_disorder"]

@@ -29,6 +29,9 @@ class Context(NamedTuple):
         with mu_grain), or ``None``.
       extra: uint32 ``shape`` random bits of rules with ``extra_bits > 0``
         (the stochastic friction rule), else ``None``.
+      site: uint32 ``shape`` *quenched* random bits of rules with
+        ``site_bits > 0`` (the disordered friction rule): drawn from the
+        member's key alone, the same at every step, else ``None``.
     """
 
     occ: jnp.ndarray
@@ -38,6 +41,7 @@ class Context(NamedTuple):
     params: dict
     glued: Optional[jnp.ndarray] = None
     extra: Optional[jnp.ndarray] = None
+    site: Optional[jnp.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,17 @@ class GravityRule(abc.ABC):
         ``decide="random"``: 16 bits per horizontal axis).
         """
         return 0
+
+    @property
+    def site_bits(self) -> bool:
+        """Whether the rule reads quenched per-site random bits (``Context.site``); default ``False``.
+
+        The engine draws one uint32 per cell from the member's key alone
+        (:func:`jaxca.engine.step.site_bits`), so they are the same at every
+        step: a property of the lattice site, not of the step.  A rule that
+        needs them overrides this (the friction rule with ``disorder=True``).
+        """
+        return False
 
     def default_params(self) -> dict:
         """Default values of :attr:`param_names` (none for gravity-only rules)."""

@@ -89,11 +89,54 @@ U_BITS = 16
 """Random bits per cell and horizontal axis of the ``"random"`` decision."""
 
 
+MAX_DISORDER = 2.0
+"""Largest disorder width sigma accepted.  The normal xi is cut at |xi| <= 5.29 (23-bit uniforms), which
+keeps the mean factor within 5e-4 of 1 up to sigma 2 (0.99 at 3, 0.94 at 4); wider fields also leave sites
+nearly frictionless and members cycling (docs/friction-model.md section 11)."""
+
+DISORDER_U_BITS = 23
+"""Bits of a site's uniform (the high 23 of its quenched word): u = (n + 1/2) / 2^23, exact in float32."""
+
+
+def _first_bad(v, ok):
+    """The first offending value of an array check, for a one-line message."""
+    bad = np.asarray(v, float)[~ok] if np.ndim(v) else np.asarray([v], float)
+    return f"{bad.reshape(-1)[0]:g}" + (f" (and {bad.size - 1} more)" if bad.size > 1 else "")
+
+
+def check_disorder(value):
+    """Raise ``ValueError`` unless every disorder width sigma is finite and in [0, MAX_DISORDER]."""
+    v = np.asarray(value, dtype=float)
+    ok = np.isfinite(v) & (v >= 0) & (v <= MAX_DISORDER)
+    if not np.all(ok):
+        raise ValueError(f"disorder (sigma) must be finite and in [0, {MAX_DISORDER:g}], got {_first_bad(v, ok)}")
+
+
+def disorder_factor(site, sigma):
+    """Each site's friction factor ``exp(sigma xi - sigma^2 / 2)``, mean 1 (docs/friction-model.md section 11).
+
+    ``site``: uint32 quenched bits (``Context.site``, one word per cell);
+    ``xi = Phi^-1(u)`` is a standard normal from the word's high
+    ``DISORDER_U_BITS`` bits, ``u = (n + 1/2) / 2^23``: exact in float32,
+    never 0 or 1, symmetric about 1/2, and ``xi`` is taken from the nearer
+    end (``-Phi^-1(1 - u)`` above 1/2; ``1 - u`` is exact there), so the
+    field is exactly symmetric and ``|xi| <= 5.29``.  ``sigma``: traced
+    scalar >= 0.  Returns float32 of ``site``'s shape, finite; exactly 1
+    everywhere at sigma = 0.
+    """
+    u = ((site >> (32 - DISORDER_U_BITS)).astype(jnp.float32) + 0.5) * jnp.float32(2.0 ** -DISORDER_U_BITS)
+    upper = u > 0.5
+    xi = jnp.where(upper, -jax.scipy.special.ndtri(1.0 - u), jax.scipy.special.ndtri(jnp.where(upper, 0.5, u)))
+    sigma = jnp.asarray(sigma, jnp.float32)
+    return jnp.exp(sigma * xi - 0.5 * sigma * sigma)
+
+
 def check_mu(name, value):
     """Raise ``ValueError`` unless every value is finite and >= 0."""
     v = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(v)) or np.any(v < 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {value}")
+    ok = np.isfinite(v) & (v >= 0)
+    if not np.all(ok):
+        raise ValueError(f"{name} must be finite and >= 0, got {_first_bad(v, ok)}")
 
 
 CARRY_TOL = 1e-5
@@ -224,12 +267,18 @@ class FrictionRule(GravityRule):
       step_thrust: add the step thrust W tan(beta) of step-edge grains to
         their push for the Eq. 1 test (docs/friction-model.md section 6a);
         ``False`` gives the rule without it, for comparison.
+      disorder: quenched friction disorder (docs/friction-model.md section
+        11): the traced parameter ``disorder`` (sigma >= 0) scales each
+        site's base-contact mu by :func:`disorder_factor`, a mean-1
+        log-normal drawn once per member and site from the member's key.
+        At sigma = 0 the rule is the one without disorder, bit for bit.
     """
 
     gravity: GravityRule = MOORE
     decide: str = "threshold"
     push_k: float = PUSH_K
     step_thrust: bool = True
+    disorder: bool = False
 
     @classmethod
     def build(cls, name, gravity, decide="threshold", **fields):
@@ -261,17 +310,26 @@ class FrictionRule(GravityRule):
         return U_BITS * len(self.axes) if self.decide == "random" else 0
 
     @property
+    def site_bits(self):
+        return self.disorder
+
+    @property
     def param_names(self):
-        return ("mu_grain", "mu_floor", "mu_wall") + (("tau",) if self.decide == "random" else ())
+        return (("mu_grain", "mu_floor", "mu_wall") + (("tau",) if self.decide == "random" else ())
+                + (("disorder",) if self.disorder else ()))
 
     def default_params(self):
-        return dict(MEASURED_MU, **({"tau": 0.1} if self.decide == "random" else {}))
+        return dict(MEASURED_MU, **({"tau": 0.1} if self.decide == "random" else {}),
+                    **({"disorder": 0.0} if self.disorder else {}))
 
     def check_param(self, name, value):
         if name == "tau":
             v = np.asarray(value, dtype=float)
-            if not np.all(np.isfinite(v)) or np.any(v <= 0):
-                raise ValueError(f"tau must be finite and > 0, got {value}")
+            ok = np.isfinite(v) & (v > 0)
+            if not np.all(ok):
+                raise ValueError(f"tau must be finite and > 0, got {_first_bad(v, ok)}")
+        elif name == "disorder":
+            check_disorder(value)
         else:
             check_mu(name, value)
 
@@ -287,6 +345,7 @@ class FrictionRule(GravityRule):
             ctx.occ, ctx.solid, p["mu_grain"], p["mu_floor"],
             p["mu_wall"] if ctx.solid is not None else None,
             weight=weight, glued=ctx.glued, k=self.push_k,
+            mu_factor=disorder_factor(ctx.site, p["disorder"]) if self.disorder else None,
         )
         if self.step_thrust:
             # Eq. 1 on a step (docs section 6a): the grain's own weight
@@ -405,8 +464,9 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
     A grain whose cell below (B) slides in direction j and that makes no
     move of its own is carried one cell that way when (a) grain-grain
     friction holds it to the body at least as well as the body is held
-    where it slides (mu_grain >= the body's contact mu: mu_floor for a body
-    on the floor), and (b) the run of carried or sliding grains of its line
+    where it slides (its own contact mu, mu_grain, >= the body's contact mu:
+    mu_floor for a body on the floor; both scaled by their sites' disorder
+    factors in the disordered rule), and (b) the run of carried or sliding grains of its line
     that it belongs to ends at a free cell: vacant, not solid, and the
     target of no accepted move (or the target of that run's own train
     head).  A free cell claimed from two or more directions goes to none,
@@ -415,7 +475,6 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
     ``goes``: the train movers per direction (+x, -x[, +y, -y]).  Returns
     the movers of the slide moves, trains and carried stacks together.
     """
-    mu_grain = ctx.params["mu_grain"]
     occ = ctx.occ
     taken = functools.reduce(
         jnp.logical_or, [neighbour(a, tuple(-o for o in d), False) for a, d in zip(accepted, moves)])
@@ -437,7 +496,8 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
     def layer(carry, x):
         belows, mus = carry
         o, bz, fr, trains, cmu = x
-        cands = [o & b & ~bz & (mu_grain >= m) for b, m in zip(belows, mus)]
+        # cmu: the candidate's own contact mu, grain on grain (mu_grain, times its site's disorder factor).
+        cands = [o & b & ~bz & (cmu >= m) for b, m in zip(belows, mus)]
         runs = [_run_claims(view(c, j), view(t, j), view(fr, j)) for j, (c, t) in enumerate(zip(cands, trains))]
         claims = functools.reduce(jnp.add, [unview(r[1], j).astype(jnp.int32) for j, r in enumerate(runs)])
         clash = claims > 1
@@ -479,6 +539,25 @@ FRICTION3D = FrictionRule.build("friction3d", MOORE3D)
 
 STOCHASTIC_FRICTION3D = FrictionRule.build("friction3d-stochastic", MOORE3D, "random")
 """:data:`FRICTION3D` with random slide decisions (32 extra bits per cell: x low, y high)."""
+
+FRICTION_DISORDER = FrictionRule.build("friction-disorder", MOORE, disorder=True)
+""":data:`FRICTION` with quenched friction disorder: the traced parameter ``disorder`` (sigma, default 0)."""
+
+FRICTION3D_DISORDER = FrictionRule.build("friction3d-disorder", MOORE3D, disorder=True)
+""":data:`FRICTION3D` with quenched friction disorder (sigma ``disorder``, default 0)."""
+
+
+
+def with_disorder(rule: GravityRule) -> FrictionRule:
+    """The quenched-disorder form of a friction rule (``FRICTION`` -> ``FRICTION_DISORDER``); ``ValueError`` otherwise."""
+    if not isinstance(rule, FrictionRule):
+        raise ValueError(f"friction disorder applies to the friction rules, not to {rule.name!r}")
+    if rule.disorder:
+        return rule
+    if rule.decide != "threshold":
+        raise ValueError(f"friction disorder is built on the threshold rules, not on {rule.name!r}")
+    return FRICTION3D_DISORDER if rule.ndim == 3 else FRICTION_DISORDER
+
 
 FIRST_SLIDE_3D = FRICTION3D.first_slide
 """Move index of the cubic lattice's first slide (+x)."""
