@@ -1,0 +1,93 @@
+"""The 2D crest against mu_grain and mu_floor, with and without friction disorder (issue 16, item 2, in 2D).
+
+Run from the repository root: ``.venv/bin/python docs/disorder/staircase.py [mu_grain] [mu_floor]``
+(about 8 minutes per parameter on 2 cores; both by default).  The exact 2D friction CA on the
+calibration scene (21 x 14 pipe, 42 free cells each side), one coefficient stepped by 0.01 with the
+other at its measured value (Table 4), sigma in {0, 0.1, 0.2, 0.3}, 32 members per value with common
+random numbers (the same keys, so the same disorder fields, at every mu).  Writes
+``staircase.json`` (a parameter it did not run keeps its earlier entry) and ``staircase.png`` here,
+and prints, per sigma, the issue's two criteria: monotone within 2 sem, and no jump between
+neighbouring mu larger than 2 sem + 1 cell.
+"""
+import json
+import os
+import sys
+
+import numpy as np
+
+from calibrate.judge import crest_at, default_scene
+from jaxca.lattice import CELL_MM
+from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.plotting import plt  # matplotlib with the Agg backend
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+GRIDS = {"mu_grain": np.round(np.arange(0.30, 1.5001, 0.01), 2), "mu_floor": np.round(np.arange(0.10, 1.2001, 0.01), 2)}
+SIGMAS = (0.0, 0.1, 0.2, 0.3)
+SEEDS = 32
+
+
+def criteria(mean, sem):
+    """Worst excess over the two criteria (> 0: broken), for a quantity that should fall as mu rises."""
+    tol = 2 * np.hypot(sem[1:], sem[:-1])
+    return {"worst_rise_over_2sem_mm": float((np.diff(mean) - tol).max()),
+            "worst_jump_over_2sem_plus_cell_mm": float((-np.diff(mean) - tol - CELL_MM).max()),
+            "largest_step_mm": float(np.abs(np.diff(mean)).max())}
+
+
+def sweep(name, scene):
+    grid = GRIDS[name]
+    runs = []
+    for s in SIGMAS:
+        mus = [{**MEASURED_MU, name: float(m)} for m in grid]
+        ev = crest_at(mus, seeds=SEEDS, seed=0, scene=scene, disorder=None if s == 0 else s, progress=True)
+        run = {"sigma": s, "width_mm": ev["width_mm"].tolist(), "width_sem": ev["width_sem"].tolist(),
+               "height_mm": ev["height_mm"].tolist(), "height_sem": ev["height_sem"].tolist(),
+               "edge_hit": ev["edge_hit"].tolist(), "settled": ev["settled"].tolist(), "wall_s": ev["wall_s"],
+               "width_criteria": criteria(ev["width_mm"], ev["width_sem"])}
+        runs.append(run)
+        print(f"{name}, sigma {s}: {run['width_criteria']}, edge {max(run['edge_hit']):.2f},"
+              f" settled {min(run['settled']):.2f}, {ev['wall_s']:.0f} s", file=sys.stderr, flush=True)
+    return {"values": grid.tolist(), "fixed": {k: v for k, v in MEASURED_MU.items() if k != name}, "runs": runs}
+
+
+def plot(out, path):
+    names = [n for n in GRIDS if n in out["sweeps"]]
+    fig, axes = plt.subplots(len(names), 2, figsize=(11, 3.8 * len(names)), constrained_layout=True, squeeze=False)
+    for row, name in zip(axes, names):
+        sw = out["sweeps"][name]
+        x = np.asarray(sw["values"])
+        for run in sw["runs"]:
+            for ax, q in zip(row, ("width", "height")):
+                m, e = np.asarray(run[f"{q}_mm"]), np.asarray(run[f"{q}_sem"])
+                ax.plot(x, m, lw=1.2, label=f"sigma {run['sigma']:g}")
+                ax.fill_between(x, m - 2 * e, m + 2 * e, alpha=0.25)
+        for ax, q, t in zip(row, ("width", "height"), CREST_MM):
+            ax.axhline(t, color="k", ls="--", lw=0.8, label="experiment (Table 3)")
+            fixed = ", ".join(f"{k} {v:g}" for k, v in sw["fixed"].items() if k != "mu_wall")
+            ax.set_xlabel(f"{name} ({fixed})")
+            ax.set_ylabel(f"crest {q} (mm)")
+        row[0].legend(fontsize=8)
+    fig.suptitle(f"2D crest, {out['seeds']} members per point, bands 2 sem: friction disorder against the staircase")
+    fig.savefig(path, dpi=110)
+
+
+def main(names):
+    scene = default_scene(2)
+    path = os.path.join(HERE, "staircase.json")
+    out = {"scene": list(scene.shape), "seeds": SEEDS, "sweeps": {}}
+    if os.path.exists(path):
+        with open(path) as fh:
+            out["sweeps"].update(json.load(fh).get("sweeps", {}))
+    for name in names:
+        out["sweeps"][name] = sweep(name, scene)
+        with open(path, "w") as fh:
+            json.dump(out, fh, indent=1)
+    plot(out, os.path.join(HERE, "staircase.png"))
+
+
+if __name__ == "__main__":
+    asked = sys.argv[1:] or list(GRIDS)
+    unknown = [n for n in asked if n not in GRIDS]
+    if unknown:
+        sys.exit(f"staircase.py: error: unknown parameter {unknown[0]!r}; choose from {sorted(GRIDS)}")
+    main(asked)
