@@ -8,7 +8,8 @@ from jaxca import engine, metrics, scenes
 from jaxca.engine import simulate
 from jaxca.forces import force_pass as force_pass3d
 from jaxca.rules import FRICTION3D, MOORE3D
-from jaxca.rules.friction import FIRST_SLIDE_3D as FIRST_SLIDE
+
+FIRST_SLIDE = FRICTION3D.first_slide
 
 SMALL = scenes.cylinder3d(diameter=7, height=5, margin=7)  # 5 x 21 x 21, 185 grains
 LOW_MU = {"mu_grain": 0.4, "mu_floor": 0.3, "mu_wall": 0.43}  # friction spreads the small heap here

@@ -558,6 +558,3 @@ def with_disorder(rule: GravityRule) -> FrictionRule:
         raise ValueError(f"friction disorder is built on the threshold rules, not on {rule.name!r}")
     return FRICTION3D_DISORDER if rule.ndim == 3 else FRICTION_DISORDER
 
-
-FIRST_SLIDE_3D = FRICTION3D.first_slide
-"""Move index of the cubic lattice's first slide (+x)."""
