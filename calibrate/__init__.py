@@ -3,15 +3,18 @@
 * :mod:`calibrate.targets` -- the measured rice crest (Table 3) and errors;
 * :mod:`calibrate.loss` -- the crest loss, the one every fit and estimator uses;
 * :mod:`calibrate.judge` -- the exact friction CA as the judge of every fit;
-* :mod:`calibrate.estimators.relaxed` -- the relaxed-model gradient of the crest loss;
-* :mod:`calibrate.estimators.score` -- the score-function gradient of the crest loss;
+* :mod:`calibrate.estimators` -- the gradient estimators of the crest loss: the
+  relaxed model's (:mod:`~calibrate.estimators.relaxed`), straight-through
+  along exact paths (:mod:`~calibrate.estimators.pathwise`), score-function
+  (:mod:`~calibrate.estimators.score`) and coupled paths
+  (:mod:`~calibrate.estimators.coupled`);
 * :mod:`calibrate.fit` -- the fits: relaxed (default), score, grid and
   CMA-ES, each validated on the exact CA; their loops in
   :mod:`calibrate.fit.loops` (optax for the gradient methods, ask/tell for the
   others), their result in :mod:`calibrate.fit.result`, their figures in
   :mod:`calibrate.plots`;
-* :mod:`calibrate.estimators.gradcheck`, :mod:`calibrate.landscape` -- both estimators
-  against exact finite differences, and the exact loss over a grid of mu;
+* :mod:`calibrate.estimators.gradcheck`, :mod:`calibrate.landscape` -- every estimator
+  against exact finite differences of the disordered CA, and the exact loss over a grid of mu;
 * :mod:`calibrate.report`, :mod:`calibrate.stability` -- error against run
   time, and the stability suite;
 * ``python -m calibrate {fit,gradcheck,landscape,report}`` -- the command line.

@@ -11,7 +11,7 @@ import numpy as np
 from calibrate import landscape
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import cma_fit, grid_fit, reachability_warning, relaxed_fit, score_fit
-from calibrate.estimators.gradcheck import gradient_check, table
+from calibrate.estimators.gradcheck import gradient_check, plot_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
@@ -78,13 +78,21 @@ def build_parser():
     f.add_argument("--validate-seeds", type=int, default=None, help="ensemble size of the final exact check"
                    " (default 256; 64 with --dim 3)")
     _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
-    gc = sub.add_parser("gradcheck", help="both gradient estimators against exact-CA finite differences",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    gc.add_argument("--seeds", type=int, default=1024, help="members of each exact ensemble and of the score"
-                    " estimator (split into --batches)")
-    gc.add_argument("--batches", type=int, default=8, help="score: batches for its standard error")
+    gc = sub.add_parser("gradcheck", help="every gradient estimator against exact finite differences of the"
+                        " disordered CA", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    gc.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2: the calibration scene on a 3 x 3 grid;"
+                    " 3: the small 3D scene at 4 points")
+    gc.add_argument("--disorder", type=float, default=0.2, metavar="SIGMA", help="quenched friction disorder"
+                    " width of the exact CA (> 0)")
     gc.add_argument("--h", type=float, default=0.05, help="finite-difference half step in mu")
-    _common_flags(gc, "folder for gradcheck.json and gradcheck.md")
+    gc.add_argument("--batch", type=int, default=128, help="reference: members added per round")
+    gc.add_argument("--max-seeds", type=int, default=512, help="reference: most members per point (an entry"
+                    " under 3 sem there is not scored)")
+    gc.add_argument("--only", default=None, help="comma-separated estimators to run (default: all of"
+                    " fd_small, twin, pathwise, score, coupled)")
+    gc.add_argument("--reuse", default=None, metavar="JSON", help="reuse the reference of an earlier"
+                    " gradcheck JSON made with the same settings")
+    _common_flags(gc, "folder for gradcheck_<dim>d.json, .md and .png")
     ls = sub.add_parser("landscape", help="exact-CA loss over a grid of (mu_grain, mu_floor)",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ls.add_argument("--points", type=int, default=11, help="grid points per coefficient")
@@ -100,6 +108,8 @@ def build_parser():
     rp.add_argument("--quick", action="store_true", help="small scene and tiny sizes (under 2 minutes)")
     rp.add_argument("--fits", default=None, help="read the calibration fits from DIR/real_<method>/fit.json"
                     " (docs/calibration/run.py writes them) instead of running them")
+    rp.add_argument("--gradcheck", default=None, metavar="DIR", help="add the gradient estimators' bias, sem and"
+                    " cost from DIR/gradcheck_2d.json and gradcheck_3d.json (calibrate gradcheck writes them)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
     rp.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
@@ -108,7 +118,10 @@ def build_parser():
 def run_report(args) -> dict:
     if args.fits and not os.path.isdir(args.fits):
         raise ValueError(f"--fits {args.fits}: no such folder")
-    return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits)
+    if args.gradcheck and not os.path.isdir(args.gradcheck):
+        raise ValueError(f"--gradcheck {args.gradcheck}: no such folder")
+    return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits,
+                        gradcheck_dir=args.gradcheck)
 
 
 def _report_text(args, out) -> str:
@@ -161,14 +174,33 @@ def _landscape_text(args, out) -> str:
 def run_gradcheck(args) -> dict:
     if not (np.isfinite(args.h) and 0 < args.h < 0.1):
         raise ValueError(f"h must be in (0, 0.1), got {args.h}")
-    out = gradient_check(seeds=args.seeds, batches=args.batches, h=args.h, seed=args.seed, progress=not args.quiet)
-    out["table"] = table(out)
+    check_disorder(args.disorder)
+    if args.disorder <= 0:
+        raise ValueError(f"--disorder must be > 0 for the check (at 0 the crest is a staircase), got {args.disorder}")
+    if args.batch < 2 or args.max_seeds < args.batch:
+        raise ValueError(f"need --batch >= 2 and --max-seeds >= --batch, got {args.batch}, {args.max_seeds}")
+    only = [o.strip() for o in args.only.split(",") if o.strip()] if args.only else None
+    reuse = None
+    if args.reuse:
+        try:
+            with open(args.reuse) as fh:
+                reuse = json.load(fh)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"--reuse {args.reuse}: cannot read it ({e})") from None
     if args.out:
         os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "gradcheck.json"), "w") as fh:
+        if not os.access(args.out, os.W_OK):
+            raise ValueError(f"--out {args.out}: not writable")
+    out = gradient_check(args.dim, sigma=args.disorder, h=args.h, batch=args.batch, max_seeds=args.max_seeds,
+                         seed=args.seed, only=only, reuse=reuse, progress=not args.quiet)
+    out["table"] = table(out)
+    if args.out:
+        stem = os.path.join(args.out, f"gradcheck_{args.dim}d")
+        with open(stem + ".json", "w") as fh:
             json.dump(out, fh, indent=2)
-        with open(os.path.join(args.out, "gradcheck.md"), "w") as fh:
+        with open(stem + ".md", "w") as fh:
             fh.write(out["table"] + "\n")
+        plot_check(out, stem + ".png")
     return out
 
 

@@ -11,6 +11,10 @@ exact runs block on their result):
    central differences, over seeds, and wall time.
 4. **Calibration**: exact-CA crest error (mm, Euclidean over width and
    height) against cumulative wall time, for every method.
+5. **Gradient estimators** (from ``calibrate gradcheck``'s JSON, when
+   ``--gradcheck DIR`` is given): each estimator's median relative error,
+   rms bias and rms standard error against exact CRN finite differences of
+   the disordered CA, against its wall time per gradient.
 
 Then the stability suite (:mod:`calibrate.stability`).  Writes
 ``error_vs_runtime.png``, ``report.json`` and ``report.md`` to ``DIR``.
@@ -163,7 +167,7 @@ def calibration_curves(scene, target, scale, progress, fits_dir=None):
 def plot(rep, path):
     from jaxca.plotting import plt  # deferred: matplotlib is heavy and only the figure needs it
 
-    fig, ax = plt.subplots(2, 2, figsize=(11, 8.5), constrained_layout=True)
+    fig, ax = plt.subplots(2, 3, figsize=(16, 8.5), constrained_layout=True)
     a = ax[0, 0]
     e = rep["exact"]
     t = [r["wall_s"] for r in e]
@@ -206,12 +210,53 @@ def plot(rep, path):
     a.set_ylabel("exact-CA crest error (mm)")
     a.set_title(f"calibration to {rep['target'][0]:g} x {rep['target'][1]:g} mm", fontsize=9)
     a.legend(fontsize=8)
+    _plot_gradients(ax[0, 2], ax[1, 2], rep.get("gradients", {}))
     for a in ax.ravel():
         a.grid(alpha=0.3, which="both")
     fig.suptitle(f"error against run time ({rep['machine']['summary']})", fontsize=10)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _plot_gradients(a_err, a_bias, grads):
+    """Panels 5 and 6: each gradient estimator's median relative error, and its rms bias and sem, against cost."""
+    if not grads:
+        for a in (a_err, a_bias):
+            a.text(0.5, 0.5, "no gradient check given (--gradcheck DIR)", ha="center", va="center",
+                   transform=a.transAxes, fontsize=9)
+        return
+    marks = {"2": "o", "3": "s"}
+    for dim, g in sorted(grads.items()):
+        for k, e in g["summary"].items():
+            if e["median_rel_err"] is None:
+                continue
+            t = max(e["wall_s_per_point"], 1e-3)
+            a_err.loglog(t, max(e["median_rel_err"], 1e-3), marks.get(dim, "o"), label=f"{k} ({dim}D)")
+            a_err.annotate(k, (t, max(e["median_rel_err"], 1e-3)), fontsize=7)
+            a_bias.loglog(t, max(e["rms_bias"], 1e-2), marks.get(dim, "o"), color="tab:red")
+            a_bias.loglog(t, max(e["rms_sem"], 1e-2), marks.get(dim, "o"), color="tab:blue", mfc="white")
+            a_bias.annotate(f"{k} {dim}D", (t, max(e["rms_bias"], 1e-2)), fontsize=7)
+    a_err.axhline(0.30, color="k", lw=0.8, ls="--", label="bar: 30 %")
+    a_err.set_xlabel("wall time per gradient (s)")
+    a_err.set_ylabel("median |estimate - exact FD| / |FD|")
+    a_err.set_title(f"gradient estimators vs exact CRN FD (sigma {next(iter(grads.values()))['sigma']})", fontsize=9)
+    a_err.legend(fontsize=6)
+    a_bias.set_xlabel("wall time per gradient (s)")
+    a_bias.set_ylabel("mm per unit mu (red: rms bias, blue open: rms sem)")
+    a_bias.set_title("gradient estimators: bias and standard error", fontsize=9)
+
+
+def load_gradchecks(folder) -> dict:
+    """``{"2": result, "3": result}`` from ``gradcheck_2d.json`` / ``gradcheck_3d.json`` in ``folder`` (those present)."""
+    out = {}
+    for dim in ("2", "3"):
+        path = os.path.join(folder, f"gradcheck_{dim}d.json")
+        if os.path.exists(path):
+            with open(path) as fh:
+                g = json.load(fh)
+            out[dim] = {k: g[k] for k in ("summary", "default", "sigma", "scene", "h", "max_seeds")}
+    return out
 
 
 def machine() -> dict:
@@ -248,13 +293,24 @@ def summary_md(rep) -> str:
             continue
         mu = ", ".join(f"{k} {v:.3f}" for k, v in c["mu"].items() if k != "mu_wall")
         lines.append(f"| {name} | {c['final_error_mm']:.1f} | {c['total_wall_s']:.0f} | {c['simulator_calls']} | {mu} |")
+    for dim, g in sorted(rep.get("gradients", {}).items()):
+        lines += ["", f"## Gradient estimators, {dim}D (sigma {g['sigma']}, scene {g['scene']['name']}"
+                      f" {g['scene']['shape']}; against exact CRN finite differences, `calibrate gradcheck`)", "",
+                  "| estimator | scored entries | signs right | median rel. error | rms bias | rms sem | s per gradient |",
+                  "|---|---|---|---|---|---|---|"]
+        for k, e in g["summary"].items():
+            f = lambda v, spec: "-" if v is None else format(v, spec)
+            lines.append(f"| {k} | {e['scored']} | {f(e['sign_ok'], '.0%')} | {f(e['median_rel_err'], '.0%')} |"
+                         f" {f(e['rms_bias'], '.1f')} | {f(e['rms_sem'], '.1f')} | {e['wall_s_per_point']:.2f} |")
+        lines.append(f"\nDefault (fastest meeting >= 90 % signs and <= 30 % median error): {g['default'] or 'none'}.")
     lines += ["", "## Stability suite", "", "| case | result | detail |", "|---|---|---|"]
     for r in rep["stability"]:
         lines.append(f"| {r['case']} | {'pass' if r['ok'] else 'FAIL'} | {r['detail']} |")
     return "\n".join(lines) + "\n"
 
 
-def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=True, fits_dir=None) -> dict:
+def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=True, fits_dir=None,
+                 gradcheck_dir=None) -> dict:
 
     cfg = QUICK if quick else FULL
     scene = SMALL if quick else default_scene()
@@ -274,6 +330,8 @@ def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=Tru
     rep["calibration"] = calibration_curves(scene, target, cfg["fit_scale"], progress=False, fits_dir=fits_dir)
     rep["calibration_source"] = fits_dir or "run here"
     say(f"calibration done, {time.perf_counter() - t0:.0f} s")
+    if gradcheck_dir:
+        rep["gradients"] = load_gradchecks(gradcheck_dir)
     rep["stability"] = run_suite(quick=quick)
     say(f"stability suite done, {time.perf_counter() - t0:.0f} s")
     rep["wall_s"] = time.perf_counter() - t0

@@ -7,6 +7,8 @@ runs each as a test.
 """
 from __future__ import annotations
 
+import time
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +24,7 @@ from jaxca.paper import MEASURED_MU
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
 from jaxca.rules import FRICTION, MOORE
-from jaxca.rules.friction import STOCHASTIC_FRICTION
+from jaxca.rules.friction import FRICTION3D_DISORDER, FRICTION_DISORDER, STOCHASTIC_FRICTION
 
 
 def _relaxed_case(tau, steps):
@@ -172,6 +174,47 @@ def case_bad_inputs(quick):
     return not bad, "every bad input gave a clear error or warning" if not bad else "; ".join(bad)
 
 
+def _disorder_case(sigma, quick):
+    """The exact disordered rule at width sigma: finite crests, exact mass, every member settled.
+
+    8 members in 2D (small scene) and, unless ``quick``, 4 in 3D (small 3D scene), seed 1, 3000 steps at most.
+    The criterion is not loosened for wide fields: from sigma 1 some members can fall into two-step cycles
+    between nearly frictionless sites (docs/friction-model.md section 11); such a case fails and says how many
+    members settled."""
+    runs = [(2, FRICTION_DISORDER, 8)] + ([] if quick else [(3, FRICTION3D_DISORDER, 4)])
+    ok, parts = True, []
+    for dim, rule, n in runs:
+        t0 = time.perf_counter()
+        r = simulate(_small(dim), rule, seeds=n, seed=1, params={"disorder": sigma}, max_steps=3000)
+        wall = time.perf_counter() - t0
+        w, h = (np.asarray(v, float) for v in metrics.crest_mm(r.occ, dim))
+        finite = bool(np.isfinite(w).all() and np.isfinite(h).all())
+        settled = int(np.sum(r.settled))
+        ok &= finite and r.mass_conserved and r.all_settled
+        parts.append(f"{dim}D: settled {settled}/{n} ({100 * settled / n:.0f} %), mass "
+                     f"{'exact' if r.mass_conserved else 'NOT conserved'}, values {'finite' if finite else 'NOT finite'}"
+                     f" (width {np.mean(w):.1f} mm, height {np.mean(h):.1f} mm), edge_hit {int(np.sum(r.edge_hit))}/{n},"
+                     f" {r.steps} steps, {wall:.1f} s")
+    return bool(ok), f"sigma {sigma:g}: " + "; ".join(parts)
+
+
+def case_disorder_zero(quick):
+    return _disorder_case(0.0, quick)
+
+
+def case_disorder_tiny(quick):
+    return _disorder_case(1e-4, quick)
+
+
+def case_disorder_one(quick):
+    return _disorder_case(1.0, quick)
+
+
+def case_disorder_max(quick):
+    """sigma 3, the widest accepted (``MAX_DISORDER``): the known shortfall, measured, not hidden."""
+    return _disorder_case(3.0, quick)
+
+
 CASES = {
     "tau = 1e-4 (stiff), relaxed gradient": case_tau_stiff,
     "tau = 10 (very soft), relaxed gradient": case_tau_soft,
@@ -183,6 +226,10 @@ CASES = {
     "degenerate scenes": case_degenerate,
     "stiff region: fits from both sides of the flank": case_stiff_region,
     "bad inputs at the API and the CLI": case_bad_inputs,
+    "friction disorder sigma = 0: finite, mass exact, settled": case_disorder_zero,
+    "friction disorder sigma = 1e-4: finite, mass exact, settled": case_disorder_tiny,
+    "friction disorder sigma = 1: finite, mass exact, settled": case_disorder_one,
+    "friction disorder sigma = 3 (the widest accepted): finite, mass exact, settled": case_disorder_max,
 }
 
 

@@ -166,6 +166,37 @@ results = [sweep(scene, FRICTION, "mu_floor", np.linspace(0.2, 1.0, 5), seeds=se
 path = plot_sweeps(results, "sweeps.png", measured={"mu_grain": 0.9, "mu_floor": 0.43})
 display(Image(filename=path))
 print(f"{scene.shape} lattice, {seeds} seeds per value" + ("" if FULL else " (small scene: FULL = True for the pipe)"))'''),
+    md("""
+## The staircase and its removal by friction disorder
+
+With one threshold F = mu N everywhere, the crest width against mu_grain is a staircase: plateaus with no
+gradient, separated by jumps. Quenched friction disorder (`FRICTION_DISORDER`, `docs/friction-model.md`
+section 11) scales each site's contact mu by a mean-1 log-normal factor of width sigma, and with sigma > 0
+the width falls smoothly and monotonically. The sweep below was computed once by `docs/disorder/staircase.py`
+(2D calibration scene, steps of 0.01, bands 2 sem; not rerun here), and the printed criteria are its worst
+excess over "monotone within 2 sem" and "no jump larger than 2 sem + 1 cell" (negative meets them). Against
+mu_floor the width is monotone too, but where the pile runs out (the lowest mu_floor) it falls so steeply
+that the jump criterion fails at every sigma."""),
+    code('''
+import importlib.util
+import io
+
+# docs/disorder/staircase.py's own plot function: importing the script runs no sweep.
+spec = importlib.util.spec_from_file_location("staircase", os.path.join(ROOT, "docs", "disorder", "staircase.py"))
+staircase = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(staircase)
+with open(os.path.join(ROOT, "docs", "disorder", "staircase.json")) as fh:
+    stair = json.load(fh)
+staircase.plot(stair, io.BytesIO())  # draws the figure from the JSON (shown here); no file is written
+plt.show()
+print(f"2D scene {tuple(stair['scene'])}, {stair['seeds']} members per point; width criteria in mm (< 0 meets them):")
+for name, sw in stair["sweeps"].items():
+    print(f"{name} {sw['values'][0]:g} to {sw['values'][-1]:g}:")
+    for run in sw["runs"]:
+        c = run["width_criteria"]
+        print(f"  sigma {run['sigma']:g}: worst rise over 2 sem {c['worst_rise_over_2sem_mm']:+.1f},"
+              f" worst jump over 2 sem + 1 cell {c['worst_jump_over_2sem_plus_cell_mm']:+.1f},"
+              f" largest step {c['largest_step_mm']:.1f}")'''),
 ]
 
 NOTEBOOKS["03_ensembles"] = [

@@ -1,29 +1,50 @@
 """The gradient check and the loss landscape (tiny sizes: the harness must run and be self-consistent)."""
+import contextlib
+
 import numpy as np
 import pytest
 
 from calibrate import landscape
 from calibrate.judge import small_scene
-from calibrate.estimators.gradcheck import gradient_check, table
+from calibrate.estimators.gradcheck import gradient_check, plot_check, table
 from calibrate.targets import Target
 
 SMALL = small_scene()
 
 
 @pytest.mark.slow
-def test_gradient_check_rows_and_signs():
-    r = gradient_check(({"mu_grain": 0.9, "mu_floor": 0.2},), seeds=8, batches=2, steps=40, scene=SMALL,
+def test_gradient_check_rows_and_the_sign_where_the_fd_is_clearly_non_zero(tmp_path):
+    """On the small scene at (0.9, 0.2), sigma 0.2: dW/dmu_floor is clearly negative (the run-out flank);
+    every 2D estimator of the disordered CA must get its sign."""
+    pt = {"mu_grain": 0.9, "mu_floor": 0.2}
+    r = gradient_check(2, [pt], batch=16, max_seeds=32, scene=SMALL, only=["fd_small", "twin", "pathwise"],
                        target=Target(150.0, 30.0), progress=False)
-    assert len(r["rows"]) == 2 and {row["coefficient"] for row in r["rows"]} == {"mu_grain", "mu_floor"}
+    assert len(r["rows"]) == 4 and {(x["coefficient"], x["quantity"]) for x in r["rows"]} == {
+        (n, q) for n in ("mu_grain", "mu_floor") for q in ("width", "height")}
     for row in r["rows"]:
-        for k in ("fd", "fd_sem", "relaxed", "relaxed_exact_residual", "score", "score_sem"):
-            assert np.isfinite(row[k])
-        assert row["relaxed_bias"] == pytest.approx(row["relaxed"] - row["fd"])
-        if row["relaxed_sign_ok"] is not None:  # only where the FD is clearly non-zero
-            assert abs(row["fd"]) > 2 * row["fd_sem"]
-    assert table(r).count("\n") == 3
-    with pytest.raises(ValueError, match="batches"):
-        gradient_check(seeds=2, batches=2, scene=SMALL, progress=False)
+        assert np.isfinite(row["fd"]) and row["sem"] >= 0 and row["seeds"] in (16, 32)
+        assert row["scored"] == (abs(row["fd"]) >= 3 * row["sem"])
+        for k in ("fd_small", "twin", "pathwise"):
+            assert np.isfinite(row[k]["value"]) and row[k]["bias"] == pytest.approx(row[k]["value"] - row["fd"])
+            assert (row[k]["sign_ok"] is None) == (not row["scored"])
+    flank = next(x for x in r["rows"] if x["coefficient"] == "mu_floor" and x["quantity"] == "width")
+    assert flank["scored"] and flank["fd"] < 0
+    for k in ("fd_small", "twin", "pathwise"):
+        assert flank[k]["sign_ok"], (k, flank[k], flank["fd"])
+    assert table(r).count("WRONG") == sum(1 for x in r["rows"] for k in r["summary"] if x[k]["sign_ok"] is False)
+    # The stored reference is reused when nothing changed (no exact runs: a second call takes no reference time).
+    again = gradient_check(2, [pt], batch=16, max_seeds=32, scene=SMALL, only=["fd_small"], reuse=r, progress=False)
+    assert again["wall_s"]["reference"] == r["wall_s"]["reference"]
+    assert [x["fd"] for x in again["rows"]] == [x["fd"] for x in r["rows"]]
+    plot_check(r, str(tmp_path / "g.png"))
+    assert (tmp_path / "g.png").stat().st_size > 0
+
+
+def test_gradient_check_refuses_bad_settings():
+    for kw, word in (({"sigma": 0.0}, "sigma"), ({"batch": 1}, "batch"), ({"only": ["nope"]}, "estimator")):
+        with pytest.raises(ValueError, match=word):
+            gradient_check(2, [{"mu_grain": 0.9, "mu_floor": 0.2}], scene=SMALL, progress=False,
+                           **{"batch": 4, "max_seeds": 4, **kw})
 
 
 def test_landscape_grid_and_plateau():
@@ -35,3 +56,18 @@ def test_landscape_grid_and_plateau():
     # A wider crest for the lowest floor friction at every mu_grain.
     w = np.asarray(g["width_mm"])
     assert np.all(w[:, 0] >= w[:, -1])
+
+
+@pytest.mark.parametrize("argv, word", [
+    (["--disorder", "0"], "disorder"), (["--disorder", "nan"], "disorder"), (["--h", "0.5"], "h must be"),
+    (["--batch", "1"], "batch"), (["--reuse", "/no/such/file.json"], "reuse"), (["--dim", "4"], "dim"),
+    (["--only", "nope", "--max-seeds", "2", "--batch", "2"], "estimator"),
+])
+def test_gradcheck_cli_bad_input_is_one_line_and_costs_no_work(argv, word, capsys):
+    from calibrate.cli import main
+
+    with pytest.raises(SystemExit) if word == "dim" else contextlib.nullcontext():
+        code = main(["gradcheck", "--quiet", *argv])
+        assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert word in err and len(err.splitlines()) == 1

@@ -137,7 +137,7 @@ def test_changing_disorder_does_not_recompile():
     assert run._cache_size() == n == 1
 
 
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), 2.5])
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), 3.5])
 def test_bad_disorder_is_a_one_line_error(bad, capsys):
     with pytest.raises(ValueError, match="disorder"):
         simulate(SMALL, FRICTION_DISORDER, seeds=1, params={"disorder": bad})

@@ -92,7 +92,7 @@ def test_gradients_finite_under_debug_nans_and_no_recompile():
     """No NaN or inf in either estimator at tau in {1, 0.1, 0.01, 0.001}; mu and tau never recompile."""
     from calibrate.estimators.score import _estimator as score_estimator
 
-    fn = _estimator(SCENE, 60, False)
+    fn = _estimator(SCENE, 60, False, False)
     sfn = score_estimator(SCENE, 60)
     before, sbefore = fn._cache_size(), sfn._cache_size()
     with jax.debug_nans(True):

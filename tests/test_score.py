@@ -87,7 +87,7 @@ def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
 
     seen = []
 
-    def fake(excess, pushed, vacant_next, load, uniform, tau):
+    def fake(excess, pushed, vacant_next, load, uniform, tau, **_):
         seen.append(np.asarray(uniform))
         return jnp.zeros(pushed.shape, jnp.int32), pushed, jnp.zeros(())
 

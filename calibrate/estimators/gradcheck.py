@@ -1,129 +1,343 @@
-"""Gradient check: both estimators against finite differences of the exact-ensemble loss.
+"""Gradient check on the disordered CA: every estimator against exact finite differences (issue 16, item 4).
 
-At each point mu and for each coefficient theta it measures d(loss)/d(theta)
-of the loss of the ensemble-mean crest (:func:`calibrate.loss.loss`, target
-155 x 30 mm by default) four ways:
+**Reference.** At each point mu = (mu_grain, mu_floor) and for each
+coefficient theta, the central finite difference of the *exact* disordered
+ensemble (:data:`jaxca.rules.FRICTION_DISORDER` / ``FRICTION3D_DISORDER``,
+sigma ``disorder``) with common random numbers: the same keys, so the same
+quenched fields, at theta - h and theta + h.  Per member the paired
+difference ``(q(theta + h) - q(theta - h)) / 2h`` of the crest width and
+height ``q``; the entry is their mean and its standard error their spread.
+Seeds are added in batches (new keys each batch) until every entry that is
+clearly non-zero has ``sem <= REL_SEM`` of its value, or ``max_seeds`` is
+reached.  An entry with ``|FD| < 3 sem`` at the largest ensemble is
+reported but not scored.
 
-* ``fd``: central finite differences of the *exact* CA with common random
-  numbers (the same ``seeds`` keys at mu - h and mu + h); its standard
-  error comes from the members' paired differences (delta method:
-  ``dL ~ L_W dW + L_H dH`` per member);
-* ``relaxed``: ``jax.grad`` of the relaxed model's own loss
-  (:func:`calibrate.estimators.relaxed.relaxed_gradient`, deterministic);
-* ``relaxed_exact_residual``: the relaxed Jacobian applied to the exact
-  crest's residual, the gradient :func:`calibrate.fit.relaxed_fit` uses;
-* ``score``: the score-function estimator (:mod:`calibrate.estimators.score`),
-  ``seeds`` members split into ``batches`` for its standard error.
+**Estimators** (each of d width / d theta and d height / d theta, mm per
+unit mu):
 
-``python -m calibrate gradcheck [--seeds 1024] [--json] [--out DIR]``
-prints the table (bias = estimate - fd) and a sign test.
+* ``fd_small`` -- the same CRN central difference on ``small_seeds``
+  members with keys the reference never uses: the cheapest honest gradient
+  (two coefficients cost four ensembles);
+* ``twin`` -- the Jacobian of the disordered rule's mean-field twin
+  (:func:`calibrate.estimators.relaxed.relaxed_gradient` with ``disorder``),
+  deterministic;
+* ``pathwise`` -- straight-through along exact disordered trajectories
+  (:mod:`calibrate.estimators.pathwise`);
+* ``score`` -- the score-function estimator of the random-decision rule
+  (:mod:`calibrate.estimators.score`, slide probability sigmoid(E / tau));
+* ``coupled`` -- the coupled-alternative-path estimator of the same
+  random-decision rule (:mod:`calibrate.estimators.coupled`).
+
+The last two differentiate a different model (per-step random decisions,
+not the quenched field); their bias against the reference is measured here
+as for the others.  Each estimator's bias (estimate - FD), its own standard
+error (the variance; 0 for the deterministic twin), and its wall time per
+point after warm-up are recorded; the score per estimator is the fraction of
+scored entries with the right sign and the median relative error
+``|estimate - FD| / |FD|``.  The default gradient is the fastest estimator
+that meets the issue's bar (>= 90 % signs right, median relative error <=
+30 %), if any does.
+
+``python -m calibrate gradcheck [--dim 2|3] [--out DIR]`` runs it and
+writes ``gradcheck_<dim>d.json``, ``.md`` and ``.png`` (estimate against FD).
 """
 from __future__ import annotations
 
 import sys
 import time
 
-import jax
 import numpy as np
 
-from calibrate.judge import crest_at, default_scene
-from calibrate.loss import loss
-from calibrate.estimators.relaxed import relaxed_gradient
-from calibrate.estimators.score import score_gradient
+from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.paper import MEASURED_MU
 
-POINTS = ({"mu_grain": 0.9, "mu_floor": 0.25}, {"mu_grain": 0.6, "mu_floor": 0.3}, {"mu_grain": 1.2, "mu_floor": 0.2})
-"""Where the default check is made: on the steep width-vs-mu_floor flank and
-at low and high mu_grain (the exact crest is flat at the measured mu)."""
-
 NAMES = ("mu_grain", "mu_floor")
+QUANTITIES = ("width", "height")
+SIGMA = 0.2
+"""The disorder width of the check (FINDINGS section 6: the staircase is gone at 0.1-0.3)."""
+GRID_2D = tuple({"mu_grain": g, "mu_floor": f} for g in (0.6, 0.9, 1.2) for f in (0.2, 0.3, 0.43))
+"""The 3 x 3 grid of the 2D check."""
+POINTS_3D = ({"mu_grain": 0.4, "mu_floor": 0.43}, {"mu_grain": 0.48, "mu_floor": 0.43},
+             {"mu_grain": 0.6, "mu_floor": 0.43}, {"mu_grain": 0.48, "mu_floor": 0.3})
+"""The 3D points: around the mu_grain where the 3D disordered crest meets 155 x 30 mm (FINDINGS section 6)."""
+REF_KEYS = ("fd", "sem", "seeds", "scored", "converged", "edge_hit", "unsettled")
+"""The fields of a reference entry (kept in each row)."""
+REL_SEM = 0.10
+"""The reference's target: sem at most this fraction of the FD's value."""
+CLEAR = 3.0
+"""An FD entry is scored when |FD| >= CLEAR sem."""
+SIGN_BAR, REL_BAR = 0.90, 0.30
+"""The issue's bar for the default gradient: signs right in >= 90 % of scored entries, median rel. error <= 30 %."""
 
 
-def _fd(points, h, seeds, seed, target, scene, progress):
-    """Exact central differences, all points and coefficients in one compiled ensemble."""
-    cands = []
-    for pt in points:
-        for n in NAMES:
-            for s in (-1, 1):
-                cands.append({**MEASURED_MU, **pt, n: pt[n] + s * h})
-    ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, progress=progress)
-    out = []
+def _say(progress):
+    return (lambda m: print(m, file=sys.stderr, flush=True)) if progress else (lambda m: None)
+
+
+def _cands(pt, h, sigma):
+    return [{**MEASURED_MU, "mu_wall": pt["mu_floor"], **pt, "disorder": sigma, n: pt[n] + s * h}
+            for n in NAMES for s in (-1, 1)]
+
+
+def paired_fd(points, *, h, sigma, seeds, seed, scene, max_steps=3000):
+    """Per-member CRN central differences at every point: ``{(i, name, quantity): (seeds,) array}``, and crests."""
+    cands = [c for pt in points for c in _cands(pt, h, sigma)]
+    ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, max_steps=max_steps)
+    out = {}
     for i in range(len(points)):
-        row = {}
         for j, n in enumerate(NAMES):
             lo, hi = 4 * i + 2 * j, 4 * i + 2 * j + 1
-            lw, lh, uw, uh = ev["width_all"][lo], ev["height_all"][lo], ev["width_all"][hi], ev["height_all"][hi]
-            g = (loss(uw.mean(), uh.mean(), target) - loss(lw.mean(), lh.mean(), target)) / (2 * h)
-            mw, mh = (lw.mean() + uw.mean()) / 2, (lh.mean() + uh.mean()) / 2
-            a, b = (float(v) for v in jax.grad(loss, argnums=(0, 1))(float(mw), float(mh), target))
-            per = (a * (uw - lw) + b * (uh - lh)) / (2 * h)
-            row[n] = {"value": float(g), "sem": float(per.std(ddof=1) / np.sqrt(len(per))),
-                      "crest_minus": [float(lw.mean()), float(lh.mean())],
-                      "crest_plus": [float(uw.mean()), float(uh.mean())]}
-        out.append(row)
+            for q in QUANTITIES:
+                a = ev[f"{q}_all"]
+                out[(i, n, q)] = (np.asarray(a[hi], np.float64) - np.asarray(a[lo], np.float64)) / (2 * h)
     return out, ev
 
 
-def gradient_check(points=POINTS, *, seeds=1024, batches=8, h=0.05, tau_relaxed=0.5, tau_score=0.05, steps=150,
-                   seed=0, target: Target = EXPERIMENT, scene=None, progress=True) -> dict:
-    """Run the check (module docstring); returns a JSON-able dict with one row per point and coefficient."""
-    if seeds < 2 * batches or batches < 2:
-        raise ValueError(f"need batches >= 2 and seeds >= 2 batches, got seeds={seeds}, batches={batches}")
-    scene = scene or default_scene()
-    t0 = time.perf_counter()
-    say = (lambda m: print(m, file=sys.stderr)) if progress else (lambda m: None)
-    fd, _ = _fd(points, h, seeds, seed, target, scene, progress)
-    t_fd = time.perf_counter() - t0
-    say(f"exact finite differences: {len(points) * 4} x {seeds} members, {t_fd:.0f} s")
-    rows = []
-    t_rel = t_score = 0.0
-    for i, pt in enumerate(points):
-        mu = dict(MEASURED_MU, **pt)
+def _summary(d):
+    n = len(d)
+    sem = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("inf")
+    return float(d.mean()), sem
+
+
+def reference(points, *, h=0.05, sigma=SIGMA, batch=128, max_seeds=1024, seed=0, scene=None, progress=True):
+    """The adaptive CRN finite-difference reference (module docstring): ``{(i, name, quantity): entry}``.
+
+    Each entry: ``fd``, ``sem``, ``seeds``, ``scored`` (|fd| >= 3 sem) and
+    ``converged`` (sem <= REL_SEM |fd|).  Batches of ``batch`` members with
+    fresh keys go to the points that still have an entry not converged,
+    until ``max_seeds``.
+    """
+    say = _say(progress)
+    diffs = {}
+    todo = list(range(len(points)))
+    b = 0
+    edge = np.zeros(len(points))
+    unsettled = np.zeros(len(points))
+    while todo:
         t = time.perf_counter()
-        rel = relaxed_gradient(scene, {**mu, "tau": tau_relaxed}, target=target, steps=steps)
-        ex = crest_at([mu], seeds=seeds, seed=seed, scene=scene)
-        rel_x = relaxed_gradient(scene, {**mu, "tau": tau_relaxed}, target=target, steps=steps,
-                                 exact_crest=(float(ex["width_mm"][0]), float(ex["height_mm"][0])))
-        t_rel += time.perf_counter() - t
-        t = time.perf_counter()
+        d, ev = paired_fd([points[i] for i in todo], h=h, sigma=sigma, seeds=batch, seed=seed + 7919 * b,
+                          scene=scene)
+        for k_local, i in enumerate(todo):
+            edge[i] = max(edge[i], float(np.max(ev["edge_hit"][4 * k_local: 4 * k_local + 4])))
+            unsettled[i] = max(unsettled[i], 1.0 - float(np.min(ev["settled"][4 * k_local: 4 * k_local + 4])))
+            for n in NAMES:
+                for q in QUANTITIES:
+                    key = (i, n, q)
+                    diffs[key] = np.concatenate([diffs.get(key, np.zeros(0)), d[(k_local, n, q)]])
+        b += 1
+        n_now = b * batch
+
+        def open_(i):  # an entry not converged yet: more members (up to max_seeds, where "not scored" is decided)
+            return any(_summary(diffs[(i, n, q)])[1] > REL_SEM * abs(_summary(diffs[(i, n, q)])[0])
+                       for n in NAMES for q in QUANTITIES)
+
+        say(f"reference: {len(todo)} point(s) x {batch} more members ({n_now} each), {time.perf_counter() - t:.0f} s")
+        todo = [i for i in todo if open_(i)] if n_now + batch <= max_seeds else []
+    out = {}
+    for key, d in diffs.items():
+        m, s = _summary(d)
+        out[key] = {"fd": m, "sem": s, "seeds": len(d), "scored": bool(abs(m) >= CLEAR * s and m != 0),
+                    "converged": bool(s <= REL_SEM * abs(m)), "edge_hit": float(edge[key[0]]),
+                    "unsettled": float(unsettled[key[0]])}
+    return out
+
+
+def _timed(fn, warm):
+    if not warm:
+        fn()  # warm-up: compile (once per estimator: mu and sigma are traced)
+    t = time.perf_counter()
+    r = fn()
+    return r, time.perf_counter() - t
+
+
+def estimators(dim):
+    """``{name: fn(scene, point, sigma, seed) -> {name: ([dW, dH], [semW, semH])}}`` for the scene's dimension."""
+    from calibrate.estimators.coupled import coupled_gradient
+    from calibrate.estimators.pathwise import pathwise_gradient
+    from calibrate.estimators.relaxed import relaxed_gradient
+    from calibrate.estimators.score import score_gradient
+
+    def fd_small(scene, pt, sigma, seed, seeds=16, h=0.05):
+        d, _ = paired_fd([pt], h=h, sigma=sigma, seeds=seeds, seed=seed, scene=scene)
+        return {n: ([_summary(d[(0, n, q)])[0] for q in QUANTITIES], [_summary(d[(0, n, q)])[1] for q in QUANTITIES])
+                for n in NAMES}
+
+    def twin(scene, pt, sigma, seed, steps=150):
+        r = relaxed_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "disorder": sigma}, steps=steps)
+        return {n: (r["dcrest"][n], [0.0, 0.0]) for n in NAMES}
+
+    def pathwise(scene, pt, sigma, seed, seeds=32, steps=200):
+        r = pathwise_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "disorder": sigma}, seeds=seeds,
+                              seed=seed, steps=steps)
+        return {n: (r["dcrest"][n], r["dcrest_sem"][n]) for n in NAMES}
+
+    def score(scene, pt, sigma, seed, seeds=64, batches=4, tau=0.05, steps=150):
         per = seeds // batches
-        sc = [score_gradient(scene, {**mu, "tau": tau_score}, target=target, seeds=per, seed=seed + 1000 * (b + 1),
-                             steps=steps)["grad"] for b in range(batches)]
-        t_score += time.perf_counter() - t
-        say(f"point {i + 1}/{len(points)} {pt}: relaxed and score done, {time.perf_counter() - t0:.0f} s")
+        runs = [score_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "tau": tau}, seeds=per,
+                               seed=seed + 1000 * (b + 1), steps=steps) for b in range(batches)]
+        out = {}
         for n in NAMES:
-            s = np.array([g[n] for g in sc])
-            f = fd[i][n]
-            row = {"point": pt, "coefficient": n, "fd": f["value"], "fd_sem": f["sem"],
-                   "fd_crest_minus": f["crest_minus"], "fd_crest_plus": f["crest_plus"],
-                   "relaxed": rel["grad"][n], "relaxed_exact_residual": rel_x["grad"][n],
-                   "score": float(s.mean()), "score_sem": float(s.std(ddof=1) / np.sqrt(len(s))),
-                   "relaxed_crest": [rel["width_mm"], rel["height_mm"]],
-                   "exact_crest": [float(ex["width_mm"][0]), float(ex["height_mm"][0])]}
-            clear = abs(f["value"]) > 2 * f["sem"] and f["value"] != 0
-            for k in ("relaxed", "relaxed_exact_residual", "score"):
-                row[f"{k}_bias"] = row[k] - f["value"]
-                row[f"{k}_sign_ok"] = bool(np.sign(row[k]) == np.sign(f["value"])) if clear else None
-            rows.append(row)
-    return {"rows": rows, "seeds": seeds, "batches": batches, "h": h, "tau_relaxed": tau_relaxed,
-            "tau_score": tau_score, "steps": steps, "target": [target.width_mm, target.height_mm],
-            "wall_s": {"fd": t_fd, "relaxed": t_rel, "score": t_score, "total": time.perf_counter() - t0}}
+            a = np.array([r["dcrest"][n] for r in runs])
+            out[n] = (a.mean(axis=0).tolist(), (a.std(axis=0, ddof=1) / np.sqrt(batches)).tolist())
+        return out
+
+    def coupled(scene, pt, sigma, seed, seeds=64, tau=0.05, steps=150):
+        r = coupled_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "tau": tau}, seeds=seeds, seed=seed,
+                             steps=steps, names=NAMES)
+        pick = lambda d, n: [d["width_mm"][n], d["height_mm"][n]]
+        return {n: (pick(r["dcrest"], n), pick(r["dcrest_sem"], n)) for n in NAMES}
+
+    return {"fd_small": fd_small, "score": score, "twin": twin, "pathwise": pathwise, "coupled": coupled}
+
+
+def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_seeds=1024, seed=0,
+                   target: Target = EXPERIMENT, scene=None, only=None, reuse=None, progress=True) -> dict:
+    """Run the check (module docstring); returns a JSON-able dict: ``rows``, ``summary``, ``default``.
+
+    ``dim`` picks the default scene and points: 2D, the calibration scene
+    and :data:`GRID_2D`; 3D, the small 3D scene (:func:`calibrate.judge.small_scene`)
+    and :data:`POINTS_3D`.  ``only``: names of the estimators to run (all by default).  ``reuse``: an
+    earlier result (its JSON); its reference is reused when it was made with the same scene, points,
+    sigma, h and seeds, and so are the columns of its estimators that are not run again.
+    """
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+    if not (0 < sigma) or not np.isfinite(sigma):
+        raise ValueError(f"the check needs a disorder width sigma > 0, got {sigma}")
+    if batch < 2 or max_seeds < batch:
+        raise ValueError(f"need batch >= 2 and max_seeds >= batch, got {batch}, {max_seeds}")
+    scene = scene or (default_scene() if dim == 2 else small_scene(3))
+    points = list(points or (GRID_2D if dim == 2 else POINTS_3D))
+    ests = estimators(scene.ndim)
+    if only:
+        unknown = set(only) - set(ests)
+        if unknown:
+            raise ValueError(f"unknown estimator(s) {sorted(unknown)}; choose from {sorted(ests)}")
+        ests = {k: v for k, v in ests.items() if k in only}
+    say = _say(progress)
+    t0 = time.perf_counter()
+    setup = {"dim": scene.ndim, "scene": {"name": scene.name, "shape": list(scene.shape),
+                                          "grains": int(scene.n_grains)},
+             "points": points, "sigma": sigma, "h": h, "batch": batch, "max_seeds": max_seeds, "seed": seed}
+    reused = reuse is not None and all(reuse.get(k) == v for k, v in setup.items())
+    if reused:
+        ref = {(i, r["coefficient"], r["quantity"]): {k: r[k] for k in REF_KEYS}
+               for i, pt in enumerate(points) for r in reuse["rows"] if r["point"] == pt}
+        t_ref = reuse["wall_s"]["reference"]
+        say("reference: reused (same scene, points, sigma, h and seeds)")
+    else:
+        if reuse is not None:
+            say("reference: the stored one was made with other settings; recomputing")
+        ref = reference(points, h=h, sigma=sigma, batch=batch, max_seeds=max_seeds, seed=seed, scene=scene,
+                        progress=progress)
+        t_ref = time.perf_counter() - t0
+    say(f"reference done: {t_ref:.0f} s")
+    est_seed = seed + 10 ** 6  # keys the reference never uses
+    rows = []
+    costs = {k: [] for k in ests}
+    for i, pt in enumerate(points):
+        got = {}
+        for name, fn in ests.items():
+            got[name], dt = _timed(lambda: fn(scene, pt, sigma, est_seed), warm=i > 0)
+            costs[name].append(dt)
+        say(f"point {i + 1}/{len(points)} {pt}: " + ", ".join(f"{k} {costs[k][-1]:.1f} s" for k in ests))
+        for n in NAMES:
+            for qi, q in enumerate(QUANTITIES):
+                r = ref[(i, n, q)]
+                row = {"point": pt, "coefficient": n, "quantity": q, **r}
+                for name in ests:
+                    v, s = got[name][n][0][qi], got[name][n][1][qi]
+                    row[name] = {"value": float(v), "sem": float(s), "bias": float(v - r["fd"]),
+                                 "sign_ok": bool(np.sign(v) == np.sign(r["fd"])) if r["scored"] else None,
+                                 "rel_err": float(abs(v - r["fd"]) / abs(r["fd"])) if r["scored"] else None}
+                rows.append(row)
+    kept = {}
+    if reused:  # estimators of the earlier run that were not run again keep their columns and costs
+        kept = {k: v for k, v in reuse["summary"].items() if k not in ests}
+        for row, old in zip(rows, reuse["rows"]):
+            row.update({k: old[k] for k in kept})
+    summary = {k: dict(v) for k, v in kept.items()}
+    for name in ests:
+        scored = [r[name] for r in rows if r["scored"]]
+        signs = [e["sign_ok"] for e in scored]
+        rel = [e["rel_err"] for e in scored]
+        summary[name] = {
+            "scored": len(scored),
+            "sign_ok": float(np.mean(signs)) if signs else None,
+            "median_rel_err": float(np.median(rel)) if rel else None,
+            "rms_bias": float(np.sqrt(np.mean([e["bias"] ** 2 for e in scored]))) if scored else None,
+            "rms_sem": float(np.sqrt(np.mean([e["sem"] ** 2 for e in scored]))) if scored else None,
+            "wall_s_per_point": float(np.mean(costs[name])),
+        }
+        s = summary[name]
+        s["meets_bar"] = bool(s["sign_ok"] is not None and s["sign_ok"] >= SIGN_BAR and s["median_rel_err"] <= REL_BAR)
+        # Accuracy per second: 1 / (median relative error x seconds per gradient).
+        s["accuracy_per_s"] = (1.0 / max(s["median_rel_err"], 1e-9) / s["wall_s_per_point"]
+                               if s["median_rel_err"] is not None else None)
+    passing = [k for k in summary if summary[k]["meets_bar"]]
+    default = max(passing, key=lambda k: summary[k]["accuracy_per_s"]) if passing else None
+    return {**setup, "rel_sem_target": REL_SEM, "target": [target.width_mm, target.height_mm], "rows": rows,
+            "summary": summary, "default": default, "wall_s": {"reference": t_ref, "total": time.perf_counter() - t0}}
 
 
 def table(result) -> str:
-    """Markdown table of :func:`gradient_check`'s rows."""
-    lines = ["| point (mu_grain, mu_floor) | d/d | exact FD +- sem | relaxed (bias) | relaxed J, exact residual"
-             " (bias) | score +- sem (bias) | signs r / rx / s |",
-             "|---|---|---|---|---|---|---|"]
-    mark = {True: "ok", False: "WRONG", None: "-"}
+    """Markdown: the reference and every estimator per entry, then the per-estimator summary."""
+    names = list(result["summary"])
+    fmt = lambda e: f"{e['value']:+.1f}" + (f" +- {e['sem']:.1f}" if e["sem"] else "")
+    lines = [f"Disorder sigma {result['sigma']}, scene {result['scene']['name']} {result['scene']['shape']}"
+             f" ({result['dim']}D), FD half step {result['h']}; mm per unit mu.", "",
+             "| point (mu_grain, mu_floor) | d/d | crest | exact FD +- sem (seeds) | " + " | ".join(names) + " |",
+             "|---|---|---|---|" + "---|" * len(names)]
     for r in result["rows"]:
         p = r["point"]
-        lines.append(
-            f"| ({p['mu_grain']}, {p['mu_floor']}) | {r['coefficient']} | {r['fd']:+.4f} +- {r['fd_sem']:.4f} |"
-            f" {r['relaxed']:+.4f} ({r['relaxed_bias']:+.4f}) |"
-            f" {r['relaxed_exact_residual']:+.4f} ({r['relaxed_exact_residual_bias']:+.4f}) |"
-            f" {r['score']:+.4f} +- {r['score_sem']:.4f} ({r['score_bias']:+.4f}) |"
-            f" {mark[r['relaxed_sign_ok']]} / {mark[r['relaxed_exact_residual_sign_ok']]} /"
-            f" {mark[r['score_sign_ok']]} |")
+        mark = "" if r["scored"] else " (not scored)"
+        conv = "" if r["converged"] or not r["scored"] else " sem > 10 %"
+        cells = []
+        for k in names:
+            e = r[k]
+            flag = "" if e["sign_ok"] is None else (" ok" if e["sign_ok"] else " WRONG")
+            cells.append(fmt(e) + flag)
+        lines.append(f"| ({p['mu_grain']}, {p['mu_floor']}) | {r['coefficient']} | {r['quantity']} |"
+                     f" {r['fd']:+.1f} +- {r['sem']:.1f} ({r['seeds']}){mark}{conv} | " + " | ".join(cells) + " |")
+    lines += ["", "| estimator | scored | signs right | median rel. error | rms bias | rms sem | s per point |"
+                  " meets bar |", "|---|---|---|---|---|---|---|---|"]
+    for k, s in result["summary"].items():
+        f = lambda v, spec: "-" if v is None else format(v, spec)
+        lines.append(f"| {k} | {s['scored']} | {f(s['sign_ok'], '.0%')} | {f(s['median_rel_err'], '.0%')} |"
+                     f" {f(s['rms_bias'], '.1f')} | {f(s['rms_sem'], '.1f')} | {s['wall_s_per_point']:.2f} |"
+                     f" {'yes' if s['meets_bar'] else 'no'} |")
+    lines += ["", f"Default gradient (fastest estimator meeting the bar): {result['default'] or 'none meets it'}."]
     return "\n".join(lines)
+
+
+def plot_check(result, path):
+    """Each estimator against the reference FD, one panel per estimator (scored entries filled)."""
+    from jaxca.plotting import plt  # matplotlib with the Agg backend
+
+    names = list(result["summary"])
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.6), constrained_layout=True,
+                             squeeze=False)
+    rows = result["rows"]
+    lim = max([abs(r["fd"]) + r["sem"] for r in rows] + [1.0]) * 1.15
+    for ax, k in zip(axes[0], names):
+        for r in rows:
+            e = r[k]
+            col = "tab:blue" if r["quantity"] == "width" else "tab:orange"
+            ax.errorbar(r["fd"], e["value"], xerr=r["sem"], yerr=e["sem"] or None, fmt="o", ms=4, color=col,
+                        mfc=col if r["scored"] else "white", lw=0.8)
+        ax.plot([-lim, lim], [-lim, lim], "k--", lw=0.8)
+        ax.axhline(0, color="0.8", lw=0.5)
+        ax.axvline(0, color="0.8", lw=0.5)
+        s = result["summary"][k]
+        sign = "-" if s["sign_ok"] is None else f"{s['sign_ok']:.0%}"
+        med = "-" if s["median_rel_err"] is None else f"{s['median_rel_err']:.0%}"
+        ax.set_title(f"{k}: signs {sign}, median err {med}\n{s['wall_s_per_point']:.2f} s per point", fontsize=9)
+        ax.set_xlabel("exact CRN finite difference (mm per unit mu)")
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+    axes[0][0].set_ylabel("estimate (mm per unit mu)")
+    fig.suptitle(f"Gradient check, {result['dim']}D, sigma {result['sigma']}: each estimator against the exact"
+                 " CRN finite difference (blue: d width, orange: d height; open: not scored)", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -30,16 +30,17 @@ import jax.numpy as jnp
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.engine import resolve_params
-from jaxca.twin.gravity import soft_crest_mm
+from jaxca.twin.gravity import soft_crest_any_mm
 from jaxca.twin.friction import check_relaxable, relaxed_friction_run
-from jaxca.rules.friction import STOCHASTIC_FRICTION
+from calibrate.judge import rule_for
+from calibrate.estimators.score import stochastic_rule_for
 
 
 @functools.lru_cache(maxsize=16)
-def _estimator(scene, steps: int, detach_forces: bool):
+def _estimator(scene, steps: int, detach_forces: bool, disorder: bool = False):
     def crest(theta):
-        p = relaxed_friction_run(scene, theta, steps, detach_forces=detach_forces)
-        w, h = soft_crest_mm(p)
+        p = relaxed_friction_run(scene, theta, steps, detach_forces=detach_forces, disorder=disorder)
+        w, h = soft_crest_any_mm(p)
         return jnp.stack([w, h]), jnp.sum(p)
 
     def fn(theta, target, ext, use_ext):
@@ -47,7 +48,8 @@ def _estimator(scene, steps: int, detach_forces: bool):
         # Loss residual: of the relaxed crest itself, or of an external (exact-CA) crest.
         c = jnp.where(use_ext, ext, wh_rel)
         value, dl_dc = jax.value_and_grad(lambda c: loss(c[0], c[1], target))(c)
-        return value, wh_rel, mass, vjp(dl_dc)[0]  # J_relaxed^T dL/dcrest
+        rows = [vjp(jnp.eye(2, dtype=wh_rel.dtype)[i])[0] for i in range(2)]  # d width, d height
+        return value, wh_rel, mass, vjp(dl_dc)[0], rows  # J_relaxed^T dL/dcrest, and J's rows
 
     return jax.jit(fn)
 
@@ -59,7 +61,10 @@ def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=
     Args:
       scene: a static scene (no lift schedule), e.g. the cylinder.
       params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (scalars;
-        missing ones take the measured values and tau = 0.1).
+        missing ones take the measured values and tau = 0.1); or, with a
+        ``disorder`` entry (sigma) and no ``tau``, the twin of the
+        disordered rule, whose temperature follows from sigma
+        (:func:`jaxca.twin.friction.exceed_prob`).
       steps: horizon (static; one compilation per horizon).
       exact_crest: optional ``(width_mm, height_mm)`` measured on the exact
         CA.  Given, the loss and its residual are those of this crest and
@@ -68,14 +73,18 @@ def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=
         crest.
 
     Returns:
-      ``{"grad": {name: value}, "loss", "width_mm", "height_mm" (the
-      relaxed crest), "mass"}``.
+      ``{"grad": {name: value}, "dcrest": {name: [d width, d height]}
+      (the relaxed Jacobian, mm per unit), "loss", "width_mm",
+      "height_mm" (the relaxed crest), "mass"}``.
     """
     check_relaxable(scene)
-    p = resolve_params(scene, STOCHASTIC_FRICTION, params, 1)
+    disorder = "disorder" in params and "tau" not in params
+    p = resolve_params(scene, rule_for(scene, True) if disorder else stochastic_rule_for(scene), params, 1)
     theta = {k: v[0] for k, v in p.items()}
     use_ext = exact_crest is not None
     ext = jnp.asarray(exact_crest if use_ext else (0.0, 0.0), jnp.float32)
-    value, crest, mass, g = _estimator(scene, int(steps), bool(detach_forces))(theta, target, ext, use_ext)
+    value, crest, mass, g, rows = _estimator(scene, int(steps), bool(detach_forces), disorder)(theta, target, ext,
+                                                                                                  use_ext)
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": float(crest[0]),
+            "dcrest": {k: [float(rows[0][k]), float(rows[1][k])] for k in g},
             "height_mm": float(crest[1]), "loss": float(value), "mass": float(mass)}

@@ -57,23 +57,25 @@ def _estimator(scene, steps: int):
         w, h = crest_mm(final.occ, scene.ndim)  # the crest metric of jaxca.metrics, traced (no gradient)
         return w.astype(jnp.float32), h.astype(jnp.float32), jnp.sum(logps)
 
-    def surrogate(theta, keys, target):
+    def crest_surrogate(theta, keys):
         w, h, lp = jax.vmap(member, in_axes=(0, None))(keys, theta)
         n = w.shape[0]
         bw = (jnp.sum(w) - w) / (n - 1)
         bh = (jnp.sum(h) - h) / (n - 1)
         # Score terms mean((w - b) log pi): their value is dropped (it is exactly 0 below), their gradient is
         # the estimate of dE[w]/dtheta.  The loss of the ensemble-mean crest, with W = E[w] carrying that
-        # gradient, is then differentiated by jax.grad: dL/dtheta = dL/dW dW/dtheta + dL/dH dH/dtheta.
+        # gradient, is then differentiated by the chain rule: dL/dtheta = dL/dW dW/dtheta + dL/dH dH/dtheta.
         sw = jnp.mean(jax.lax.stop_gradient(w - bw) * lp)
         sh = jnp.mean(jax.lax.stop_gradient(h - bh) * lp)
         W = jnp.mean(w) + (sw - jax.lax.stop_gradient(sw))
         H = jnp.mean(h) + (sh - jax.lax.stop_gradient(sh))
-        return loss(W, H, target), (jnp.mean(w), jnp.mean(h))
+        return jnp.stack([W, H]), (jnp.mean(w), jnp.mean(h))
 
     def value_and_grads(theta, keys, target):
-        (_, aux), g = jax.value_and_grad(surrogate, has_aux=True)(theta, keys, target)
-        return g, aux
+        wh, vjp, aux = jax.vjp(lambda th: crest_surrogate(th, keys), theta, has_aux=True)
+        dl = jax.grad(lambda c: loss(c[0], c[1], target))(wh)
+        rows = [vjp(jnp.eye(2, dtype=wh.dtype)[i])[0] for i in range(2)]  # dE[w], dE[h]
+        return vjp(dl)[0], rows, aux
 
     return jax.jit(value_and_grads)
 
@@ -89,14 +91,16 @@ def score_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=25
       steps: fixed horizon of every run (static).
 
     Returns:
-      ``{"grad": {name: value}, "width_mm", "height_mm", "loss"}``, the
-      crest figures being the ensemble means of the stochastic model.
+      ``{"grad": {name: value}, "dcrest": {name: [dE[w], dE[h]]}, "width_mm",
+      "height_mm", "loss"}``, the crest figures being the ensemble means of
+      the stochastic model (derivatives in mm per unit).
     """
     if seeds < 2:
         raise ValueError(f"the score-function estimator needs >= 2 seeds, got {seeds}")
     p = resolve_params(scene, stochastic_rule_for(scene), params, 1)
     theta = {k: v[0] for k, v in p.items()}
     keys = ensemble_keys(seed, seeds)
-    g, (W, H) = _estimator(scene, int(steps))(theta, keys, target)
+    g, rows, (W, H) = _estimator(scene, int(steps))(theta, keys, target)
     W, H = float(W), float(H)
-    return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss(W, H, target)}
+    return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss(W, H, target),
+            "dcrest": {k: [float(rows[0][k]), float(rows[1][k])] for k in g}}

@@ -1,7 +1,10 @@
 """The 2D crest against mu_grain and mu_floor, with and without friction disorder (issue 16, item 2, in 2D).
 
-Run from the repository root: ``.venv/bin/python docs/disorder/staircase.py [mu_grain] [mu_floor]``
-(about 8 minutes per parameter on 2 cores; both by default).  The exact 2D friction CA on the
+Run from the repository root: ``.venv/bin/python docs/disorder/staircase.py [--dim 3] [mu_grain] [mu_floor]``
+(2D: about 8 minutes per parameter on 2 cores; both by default).  ``--dim 3`` runs the 3D lattice in
+steps of 0.025 on the small 3D scene (:func:`calibrate.judge.small_scene`: a 7-cell disc 5 layers high,
+185 grains; the calibration pipe's 4,662 grains cost about 5 s per member here) and writes
+``staircase3d.json`` and ``staircase3d.png``.  The exact 2D friction CA on the
 calibration scene (21 x 14 pipe, 42 free cells each side), one coefficient stepped by 0.01 with the
 other at its measured value (Table 4), sigma in {0, 0.1, 0.2, 0.3}, 32 members per value with common
 random numbers (the same keys, so the same disorder fields, at every mu).  Writes
@@ -15,13 +18,15 @@ import sys
 
 import numpy as np
 
-from calibrate.judge import crest_at, default_scene
+from calibrate.judge import crest_at, default_scene, small_scene
 from jaxca.lattice import CELL_MM
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.plotting import plt  # matplotlib with the Agg backend
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 GRIDS = {"mu_grain": np.round(np.arange(0.30, 1.5001, 0.01), 2), "mu_floor": np.round(np.arange(0.10, 1.2001, 0.01), 2)}
+GRIDS3 = {"mu_grain": np.round(np.arange(0.20, 1.2001, 0.025), 3),
+          "mu_floor": np.round(np.arange(0.10, 1.0001, 0.025), 3)}
 SIGMAS = (0.0, 0.1, 0.2, 0.3)
 SEEDS = 32
 
@@ -34,8 +39,8 @@ def criteria(mean, sem):
             "largest_step_mm": float(np.abs(np.diff(mean)).max())}
 
 
-def sweep(name, scene):
-    grid = GRIDS[name]
+def sweep(name, scene, grids=GRIDS):
+    grid = grids[name]
     runs = []
     for s in SIGMAS:
         mus = [{**MEASURED_MU, name: float(m)} for m in grid]
@@ -67,27 +72,34 @@ def plot(out, path):
             ax.set_xlabel(f"{name} ({fixed})")
             ax.set_ylabel(f"crest {q} (mm)")
         row[0].legend(fontsize=8)
-    fig.suptitle(f"2D crest, {out['seeds']} members per point, bands 2 sem: friction disorder against the staircase")
+    fig.suptitle(f"{out.get('dim', 2)}D crest ({out['scene']}), {out['seeds']} members per point, bands 2 sem:"
+                 " friction disorder against the staircase")
     fig.savefig(path, dpi=110)
 
 
-def main(names):
-    scene = default_scene(2)
-    path = os.path.join(HERE, "staircase.json")
-    out = {"scene": list(scene.shape), "seeds": SEEDS, "sweeps": {}}
+def main(names, dim=2):
+    scene = default_scene(2) if dim == 2 else small_scene(3)
+    stem = os.path.join(HERE, "staircase" if dim == 2 else "staircase3d")
+    path = stem + ".json"
+    out = {"scene": list(scene.shape), "seeds": SEEDS, "sweeps": {}, "dim": dim}
     if os.path.exists(path):
         with open(path) as fh:
             out["sweeps"].update(json.load(fh).get("sweeps", {}))
     for name in names:
-        out["sweeps"][name] = sweep(name, scene)
+        out["sweeps"][name] = sweep(name, scene, GRIDS if dim == 2 else GRIDS3)
         with open(path, "w") as fh:
             json.dump(out, fh, indent=1)
-    plot(out, os.path.join(HERE, "staircase.png"))
+    plot(out, stem + ".png")
 
 
 if __name__ == "__main__":
-    asked = sys.argv[1:] or list(GRIDS)
-    unknown = [n for n in asked if n not in GRIDS]
-    if unknown:
-        sys.exit(f"staircase.py: error: unknown parameter {unknown[0]!r}; choose from {sorted(GRIDS)}")
-    main(asked)
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="staircase.py", description=__doc__.splitlines()[0])
+    ap.add_argument("--dim", type=int, choices=(2, 3), default=2)
+    ap.add_argument("names", nargs="*", metavar="PARAMETER", help="mu_grain and/or mu_floor (default: both)")
+    a = ap.parse_args()
+    for n in a.names:
+        if n not in GRIDS:
+            ap.error(f"unknown parameter {n!r}; choose from {sorted(GRIDS)}")
+    main(a.names or list(GRIDS), a.dim)

@@ -89,10 +89,10 @@ U_BITS = 16
 """Random bits per cell and horizontal axis of the ``"random"`` decision."""
 
 
-MAX_DISORDER = 2.0
+MAX_DISORDER = 3.0
 """Largest disorder width sigma accepted.  The normal xi is cut at |xi| <= 5.29 (23-bit uniforms), which
-keeps the mean factor within 5e-4 of 1 up to sigma 2 (0.99 at 3, 0.94 at 4); wider fields also leave sites
-nearly frictionless and members cycling (docs/friction-model.md section 11)."""
+keeps the mean factor within 5e-4 of 1 up to sigma 2 and 0.99 at 3 (0.94 at 4, refused); from sigma 1 such
+fields also leave sites nearly frictionless and some members cycling (docs/friction-model.md section 11)."""
 
 DISORDER_U_BITS = 23
 """Bits of a site's uniform (the high 23 of its quenched word): u = (n + 1/2) / 2^23, exact in float32."""
@@ -208,7 +208,7 @@ def _sliding_bodies(excess, pushed, vacant_next, load):
     return end, pushed & head_ok & (q < p_end - tol)
 
 
-def _random_bodies(excess, pushed, vacant_next, load, uniform, tau):
+def _random_bodies(excess, pushed, vacant_next, load, uniform, tau, invert=None, z_shift=None):
     """The stochastic version: each chain's body slides with probability sigmoid(E / tau).
 
     ``E = P(b) - q(b) - tol`` is the chain's largest end-part excess (the
@@ -217,6 +217,15 @@ def _random_bodies(excess, pushed, vacant_next, load, uniform, tau):
     excess > tol) or, if there is none, the shortest end part with the
     largest excess.  Returns ``(end, member, logp)`` with ``logp`` the
     log-probability of the row's decisions (summed over heads).
+
+    For :mod:`calibrate.estimators.coupled` (both ``None`` otherwise, and
+    then nothing of them is compiled): ``invert``, bool like ``excess``,
+    inverts the decision of every chain whose *head* (last cell) it marks,
+    after the draw and before the body, the squeeze and the acceptance
+    (marks on other cells do nothing); ``z_shift``, float like ``excess``,
+    is added to the logit of the chain headed there (all zeros change
+    nothing: ``z + 0 == z``), so ``d logp / d z_shift`` is ``fire - p`` at
+    every head and 0 elsewhere.
     """
     nx = excess.shape[-1]
     end, q, p_end, head_ok = _chains(excess, pushed, vacant_next)
@@ -224,7 +233,11 @@ def _random_bodies(excess, pushed, vacant_next, load, uniform, tau):
     q_end = jnp.take_along_axis(q, end, axis=-1)
     e = p_end - q_end - tol
     z = e / tau
+    if z_shift is not None:
+        z = z + jnp.take_along_axis(z_shift, end, axis=-1)
     fire = jnp.take_along_axis(uniform, end, axis=-1) < jax.nn.sigmoid(z)
+    if invert is not None:
+        fire = fire ^ jnp.take_along_axis(invert, end, axis=-1)
     body = jnp.where(e > 0, q < p_end - tol, q <= q_end)
     member = pushed & head_ok & fire & body
     is_head = pushed & head_ok & (end == jnp.arange(nx))
@@ -356,13 +369,25 @@ class FrictionRule(GravityRule):
         return f
 
     def _bodies(self, ctx, excess, pushed, vacant_next, load, axis, flipped):
-        """Sliding bodies along one line view (+a, or -a on flipped lines): ``(end, member, logp)``."""
+        """Sliding bodies along one line view (+a, or -a on flipped lines): ``(end, member, logp)``.
+
+        The random decision reads two optional entries of ``ctx.params``
+        (not rule parameters; only :mod:`calibrate.estimators.coupled` passes
+        them, and without them the rule is unchanged): ``"flip"``, bool
+        ``(2 * n_axes, *shape)``, and ``"z_shift"``, float32 of that shape,
+        one lattice per slide direction (+x, -x, +y, -y, as the slide moves),
+        handed to :func:`_random_bodies` as ``invert`` and ``z_shift``.
+        """
         if self.decide == "threshold":
             end, member = _sliding_bodies(excess, pushed, vacant_next, load)
             return end, member, jnp.zeros((), load.dtype)
         half = (ctx.extra >> (U_BITS * (axis - 1))) & ((1 << U_BITS) - 1)
-        u = _lines((half.astype(jnp.float32) + 0.5) / float(1 << U_BITS), axis)
-        return _random_bodies(excess, pushed, vacant_next, load, flip(u) if flipped else u, ctx.params["tau"])
+        u = (half.astype(jnp.float32) + 0.5) / float(1 << U_BITS)
+        view = lambda a: flip(_lines(a, axis)) if flipped else _lines(a, axis)
+        slot = 2 * (axis - 1) + int(flipped)
+        extra = {k: view(ctx.params[n][slot]) if n in ctx.params else None
+                 for k, n in (("invert", "flip"), ("z_shift", "z_shift"))}
+        return _random_bodies(excess, pushed, vacant_next, load, view(u), ctx.params["tau"], **extra)
 
     def _trains(self, ctx, f, axis):
         """Trains along one axis, in the line view: ``((in_p, end_p, in_m, end_m), logp)`` (-a ones flipped)."""

@@ -1,6 +1,7 @@
 """The soft-probability relaxation of the Section 4 friction rule.
 
-State: occupancy probabilities ``p`` (float ``(nz, nx)``, in [0, 1]).  Every
+State: occupancy probabilities ``p`` (float ``(nz, nx)``, or ``(nz, nx, ny)``
+on the cubic lattice; in [0, 1]).  Every
 part of :class:`jaxca.rules.friction.FrictionRule` becomes an expected flux
 under the mean-field (independent cells) assumption, and every threshold of
 Eq. 1 (H > F = mu N) becomes a sigmoid of temperature ``tau`` (grain
@@ -52,6 +53,13 @@ The step thrust's geometry (the terrace length m of a step edge) is taken
 from the rounded state ``p > 1/2`` and not differentiated; it does not
 depend on mu.  Solid cells are static; walls get the Janssen term.  Not
 relaxed: the lift schedule, glued cells and the tilt test (a clear error).
+
+**The cubic lattice** (``p`` of shape ``(nz, nx, ny)``, axes z, x, y): the
+same parts over the two horizontal axes and the four slide directions, the
+3D Moore rule's fluxes (:func:`jaxca.twin.gravity.moore3d_flux`), the exact
+rule's one-direction step as a probability split and an exclusivity guard
+(:func:`_relaxed_friction_step3d`, docs/relaxation.md section 11); the soft
+crest is :func:`jaxca.twin.gravity.soft_crest3d_mm`.
 """
 from __future__ import annotations
 
@@ -61,9 +69,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, _shift_x, below, contact_mu, force_layers, step_slopes
+from jaxca.forces import PUSH_K, _shift_x, below, contact_mu, directions, force_layers, offset, step_slopes
 from jaxca.lattice import neighbour, scan_x
-from jaxca.twin.gravity import moore_flux
+from jaxca.twin.gravity import moore3d_flux, moore3d_inflow, moore_flux, uniform_share
 from jaxca.rules.friction import CARRY_TOL
 
 
@@ -209,20 +217,121 @@ def _bodies(excess, pushed, rest_p, load, tau):
     return pi, beta, fire
 
 
-def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False):
+# ---------------------------------------------------------------- disorder (docs/relaxation.md section 8)
+M_MIN = 1e-6
+"""A body whose mean resist is below this many grain weights is frictionless: the hard test ``e > 0``
+(keeps ``e / M`` and its derivative finite in float32)."""
+
+
+def exceed_prob(e, m, q, sigma):
+    """P(sum_i f_i c_i < M + e): a body's friction sum beaten by its push, under quenched disorder.
+
+    The body's mean resist is ``M = sum c_i`` and its excess ``e = sum (D_i
+    - c_i) - tol`` (so the push less the tolerance is ``M + e``); each site's
+    factor ``f_i`` is the exact rule's mean-1 log-normal of width ``sigma``
+    (:func:`jaxca.rules.friction.disorder_factor`), independent across sites,
+    so the sum has mean ``M`` and variance ``expm1(sigma^2) Q``, ``Q = sum
+    c_i^2``.  The sum is taken as log-normal with those two moments
+    (Fenton-Wilkinson): with ``s^2 = log1p(expm1(sigma^2) Q / M^2)``::
+
+        P = Phi((log1p(e / M) + s^2 / 2) / s)
+
+    exact for a body of one grain (``s = sigma``), and 0 when the push does
+    not exceed the tolerance (``M + e <= 0``).  ``M < M_MIN`` (no friction)
+    and ``s = 0`` (sigma 0) give the hard test ``e > 0``.  Every branch is
+    guarded with the double-where trick: finite values and gradients for
+    every input.  Arrays of one shape (grain weights), ``sigma`` a scalar.
+    """
+    hard = (e > 0).astype(e.dtype)
+    has_m = m > M_MIN
+    m_safe = jnp.where(has_m, m, 1.0)
+    rel = jnp.where(has_m, e / m_safe, 0.0)
+    # Q / M^2 <= 1 for non-negative resists (clipped: the mean-field sums need not keep it exactly).
+    ratio = jnp.clip(jnp.where(has_m, q / (m_safe * m_safe), 0.0), 0.0, 1.0)
+    s2 = jnp.log1p(jnp.expm1(sigma * sigma) * ratio)
+    soft = has_m & (s2 > 0)
+    soft_ok = soft & (rel > -1.0)
+    s_safe = jnp.sqrt(jnp.where(soft_ok, s2, 1.0))
+    z = (jnp.log1p(jnp.where(soft_ok, rel, 0.0)) + 0.5 * s2) / s_safe
+    prob = jax.scipy.special.ndtr(jnp.where(soft_ok, z, 0.0))
+    return jnp.where(soft_ok, prob, jnp.where(soft, 0.0, hard))
+
+
+def gate_prob(mu_g, contact, sigma):
+    """P(mu_g f_1 >= contact f_2): the carried-stack gate under disorder (two independent site factors).
+
+    ``ln f_1 - ln f_2 ~ N(0, 2 sigma^2)``, so ``P = Phi(ln(mu_g / contact) /
+    (sigma sqrt 2))``: 1/2 on a grain-on-grain body, where the exact rule
+    compares two sites' draws of the same mu.  At sigma 0 the hard gate
+    ``mu_g >= contact``; a zero contact mu always passes.
+    """
+    hard = (mu_g >= contact).astype(contact.dtype)
+    ok = (contact > 0) & (mu_g > 0) & (sigma > 0)
+    sig = jnp.where(sigma > 0, sigma, 1.0)
+    r = jnp.log(jnp.where(ok, mu_g, 1.0)) - jnp.log(jnp.where(ok, contact, 1.0))
+    return jnp.where(ok, jax.scipy.special.ndtr(r / (sig * np.sqrt(2.0))), hard)
+
+
+def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
+    """:func:`_bodies` with the slide test of Eq. 1 under quenched disorder: ``(pi, beta, fire)``.
+
+    The body's excess and its resist moments ``M``, ``Q`` are carried along
+    the same Lindley walk (they restart where the carry does); a head fires
+    with :func:`exceed_prob` of its best body (itself plus the carried end
+    part before it), and a grain belongs to the body with the probability
+    that the end part from it (plus the best part before it) beats its
+    friction.  ``docs/relaxation.md`` section 8.
+    """
+    a = jnp.where(pushed, excess, 0.0)
+    c = jnp.where(pushed, resist, 0.0)
+    pi = jnp.where(pushed, rest_p, 0.0)
+    lind = _lindley(a, pi)
+    tol = CARRY_TOL * (1.0 + load)
+    # Moments of the carried end part: restart where the carry is 0 (a step: no gradient through the kink).
+    g = jax.lax.stop_gradient((lind > 0).astype(a.dtype))
+    m_c = _affine(g * c, g * pi)
+    q_c = _affine(g * c * c, g * pi)
+    prev = lambda y: _shift_x(y, -1, 0.0)
+    u = pi * prev(lind) + a  # the head's own excess plus the carried part (not clamped at 0)
+    fire = exceed_prob(u - tol, pi * prev(m_c) + c, pi * prev(q_c) + c * c, sigma)
+    pi_next = _shift_x(pi, 1, 0.0)
+    v = _affine(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
+    m_v = _affine(c, pi_next, reverse=True)
+    q_v = _affine(c * c, pi_next, reverse=True)
+    beta = exceed_prob(v + prev(lind), m_v + prev(m_c), q_v + prev(q_c), sigma)
+    return pi, beta, fire
+
+
+def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False,
+                          disorder=False):
     """One relaxed step of the friction rule: ``p -> p'`` (mass-exact to rounding).
 
     Args:
       p: float ``(nz, nx)`` occupancy probabilities (0 on solid cells).
       params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (traced
-        scalars; tau in grain weights, > 0).
+        scalars; tau in grain weights, > 0), or with ``disorder`` instead of
+        ``tau`` the disorder width sigma.
+      disorder: static; the twin of the disordered rule
+        (:data:`jaxca.rules.FRICTION_DISORDER`): every slide test and the
+        carried-stack gate become the probability that the disordered
+        threshold is exceeded (:func:`exceed_prob`, :func:`gate_prob`), so
+        the temperature follows from sigma and there is no ``tau``.
       solid: bool numpy ``(nz, nx)`` or ``None`` (static).
       detach_forces: static; differentiate the loads and forces only
         through mu, not through the state (the value is unchanged).  This
         cuts the chaotic state-to-decision feedback that makes the full
         pathwise gradient explode over long horizons (docs/relaxation.md).
+
+    A 3D state ``(nz, nx, ny)`` (axes z, x, y; solid of that shape) runs the
+    twin of :data:`jaxca.rules.FRICTION3D` (or ``FRICTION3D_DISORDER``):
+    :func:`_relaxed_friction_step3d`, whose docstring lists what it
+    approximates beyond the 2D twin.
     """
-    mu_g, mu_f, tau = params["mu_grain"], params["mu_floor"], params["tau"]
+    if p.ndim == 3:
+        return _relaxed_friction_step3d(p, params, solid, k=k, step_thrust=step_thrust, detach_forces=detach_forces,
+                                        disorder=disorder)
+    mu_g, mu_f = params["mu_grain"], params["mu_floor"]
+    temp = params["disorder"] if disorder else params["tau"]
     mu_w = params.get("mu_wall", mu_f)
     nz, nx = p.shape
     sol = None if solid is None or not np.any(solid) else np.asarray(solid, bool)
@@ -243,9 +352,13 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     pushed_r = (f["carry_right"] > 0) | (push > 0)
     pushed_l = (f["carry_left"] > 0) | (push < 0)
     flip = lambda a: a[:, ::-1]
-    pi_r, beta_r, fire_r = _bodies(excess_r, pushed_r, f["rest"], f["load"], tau)
-    pi_l, beta_l, fire_l = (flip(a) for a in _bodies(flip(excess_l), flip(pushed_l), flip(f["rest"]),
-                                                      flip(f["load"]), tau))
+    if disorder:
+        bodies = lambda ex, res, pu, rest, load: _bodies_disordered(ex, res, pu, rest, load, temp)
+    else:
+        bodies = lambda ex, res, pu, rest, load: _bodies(ex, pu, rest, load, temp)
+    pi_r, beta_r, fire_r = bodies(excess_r, f["resist"], pushed_r, f["rest"], f["load"])
+    pi_l, beta_l, fire_l = (flip(a) for a in bodies(flip(excess_l), flip(f["resist"]), flip(pushed_l), flip(f["rest"]),
+                                                     flip(f["load"])))
     rho_r = jnp.where(pushed_r, f["rho"], 0.0)
     rho_l = jnp.where(pushed_l, f["rho"], 0.0)
 
@@ -280,7 +393,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     # Carried stacks, bottom-up over rows.
     idle = jnp.maximum(p - grav_out - t_r - t_l, 0.0)
     free = jnp.maximum(free0 - head_in, 0.0)
-    gate = (mu_g >= f["contact_mu"]).astype(p.dtype)
+    gate = gate_prob(mu_g, f["contact_mu"], temp) if disorder else (mu_g >= f["contact_mu"]).astype(p.dtype)
 
     def row(carry, x):
         g_r, g_l = carry  # carriable right/left flux of the row below
@@ -308,24 +421,282 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     return p - out + inflow
 
 
+# ---------------------------------------------------------------- the cubic lattice (docs/relaxation.md section 11)
+DIRECTIONS_3D = directions(2)
+"""The slide directions of the cubic lattice, ``(layer axis, sign)``: +x, -x, +y, -y (moves 10-13 of FRICTION3D)."""
+
+
+def _view(a, lattice_axis, sign):
+    """A direction's line view: ``lattice_axis`` moved last, reversed for ``sign < 0``, so the direction is +last."""
+    a = jnp.moveaxis(a, lattice_axis, -1)
+    return a[..., ::-1] if sign < 0 else a
+
+
+def _unview(a, lattice_axis, sign):
+    """Inverse of :func:`_view`."""
+    a = a[..., ::-1] if sign < 0 else a
+    return jnp.moveaxis(a, -1, lattice_axis)
+
+
+def _soft_forces3d(p, sol, mu_grain, mu_floor, mu_wall, k):
+    """:func:`soft_forces` on the cubic lattice: :func:`jaxca.forces.force_layers` on probability masks.
+
+    Returns the :class:`jaxca.forces.Layers` (per-axis pushes ``(2, ...)``,
+    carries ``(4, ...)`` in the order of :func:`jaxca.forces.directions`)
+    and the contact mu.
+    """
+    has_solid = sol is not None
+    s = np.zeros(p.shape, bool) if sol is None else sol
+    below_b = below(jnp.minimum(p + jnp.asarray(s, p.dtype), 1.0), 1.0)
+    below_solid = below(jnp.asarray(s), True)
+    mu_cell = contact_mu(below_solid, mu_grain, mu_floor, p.dtype)
+    f = force_layers(p, below_b, mu_cell, ~below_solid, jnp.asarray(s) if has_solid else None, mu_wall, k=k,
+                     lindley_fn=_lindley, fused=True)
+    return f, mu_cell
+
+
+def _step_thrusts_rounded(p, solid):
+    """W tan(beta) of step-edge grains along x and y, ``(2, nz, nx, ny)``, on the rounded state (not differentiated)."""
+    occ = jax.lax.stop_gradient(p) > 0.5
+    blocked = occ if solid is None else occ | jnp.asarray(solid)
+    return step_slopes(blocked, below(occ, False), below(blocked, True)).astype(p.dtype)
+
+
+def _survival(kill, link_prev):
+    """P(no killed grain from a body's tail to x), forward along the last axis (the 2D twin's survival scan)."""
+    return _affine((1.0 - kill) * (1.0 - link_prev), (1.0 - kill) * link_prev)
+
+
+def _prefer_prob(diff, resist, temp, disorder):
+    """P(a grain in an x-train and a y-train keeps x): the exact rule's step 4 (``score_x > score_y``) relaxed.
+
+    ``diff = score_x - score_y`` (expected scores, grain weights).  Without
+    disorder ``sigmoid(diff / tau)``, the temperature of every other test;
+    with disorder ``Phi(diff / w)``, ``w = sqrt(2 expm1(sigma^2)) C`` with
+    ``C`` the grain's expected resist: each score is taken to scatter as one
+    site's friction ``f C`` does (a heuristic width; the exact rule's scores
+    carry the disorder of every site their carries crossed).  Both are 1/2
+    at ``diff = 0``, the exact rule's fair bit, and the hard comparison as
+    the temperature goes to 0 (``w = 0``: sigma 0 or no resist).
+    """
+    if not disorder:
+        return jax.nn.sigmoid(diff / temp)
+    hard = jnp.where(diff > 0, 1.0, jnp.where(diff == 0, 0.5, 0.0)).astype(diff.dtype)
+    w2 = 2.0 * jnp.expm1(temp * temp) * resist * resist
+    soft = w2 > 0
+    w = jnp.sqrt(jnp.where(soft, w2, 1.0))
+    return jnp.where(soft, jax.scipy.special.ndtr(jnp.where(soft, diff, 0.0) / w), hard)
+
+
+def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False,
+                             disorder=False):
+    """One relaxed step of :data:`jaxca.rules.FRICTION3D` on a cubic lattice ``(nz, nx, ny)`` (mass-exact).
+
+    The 2D twin's parts, taken to the two horizontal axes and the four
+    slide directions d = +x, -x, +y, -y; each line part runs on the
+    direction's line view (the axis moved last, reversed for -), where it
+    is the 2D twin's +x formula.  In order (docs/relaxation.md section 11):
+
+    1. **Gravity**: :func:`jaxca.twin.gravity.moore3d_flux` (the 9 moves of
+       the 3D Moore rule, its ranks and uniform random choices as shares).
+    2. **Forces**: :func:`jaxca.forces.force_layers` on probability masks
+       (as :func:`soft_forces`), with the step thrust along x and y from
+       the rounded state.
+    3. **Bodies** per direction: the 2D twin's pushed chain (a hard sign
+       test), ``pi``, ``beta``, ``fire`` (:func:`_bodies`, or
+       :func:`_bodies_disordered` with ``disorder``), and the proposing
+       probability ``Pc`` (given the grain, head target vacant).
+    4. **Squeeze**, conditional: a member of a d-body is squeezed with the
+       probability ``Pc_{-d}`` that it is in a proposing body the opposite
+       way (the 2D twin uses the product ``Pc_d Pc_{-d}``, the same on
+       binary states; the conditional form keeps the two directions'
+       survivals to P(exactly one) under independence).
+    5. **One direction** (the exact rule's step 4) as a probability split:
+       with ``M_a`` the probability that the grain is in a proposing,
+       unsqueezed a-train, a member of an x-train is lost with ``M_y (1 -
+       pi_x)`` and of a y-train with ``M_x pi_x`` (so the two axes' shares
+       add up to P(in either) under independence); ``pi_x`` is the
+       comparison of the expected scores ``|D_a| + c_+a + c_-a`` relaxed
+       (:func:`_prefer_prob`: a sigmoid of tau, or a probit of a heuristic
+       disorder width; 1/2 on an exact tie, the exact rule's fair bit).
+       Squeeze and loss multiply into one kill factor per member; the
+       survival ``q`` is the 2D twin's forward scan of it.
+    6. **Acceptance** of a head's slide into its target: the target free of
+       gravity winners (ranks 0-2 first) times the uniform share among the
+       other three slide directions' heads proposing into it
+       (:func:`jaxca.twin.gravity.uniform_share`; 1 - a/2 for one rival, as
+       in 2D).  Trains ``T_d(y) = r pi beta (acc + T_d(y+1))``.
+    7. **Exclusivity guard** ``r``: under independence a grain's four
+       train probabilities need not sum to at most its resting probability
+       (the exact rule's trains are exclusive).  Where ``sum_d T_d`` exceeds
+       ``p`` less the gravity outflow, every link of that cell is scaled by
+       ``r = (p - out_gravity) / sum_d T_d`` and the trains are walked
+       again (a smaller link only lowers every inflow, so targets keep
+       their capacity).  ``r = 1`` wherever the sum fits, on binary states
+       too (the twin's trains there are the exact rule's); it is what keeps
+       ``p`` in [0, 1] on every state.
+    8. **Carried stacks**, bottom-up over layers along the four directions:
+       the 2D twin's row recursion along the direction's lines of each
+       layer, with the free end cell unclaimed by all three other
+       directions' adjacent candidates (the exact rule: a cell claimed from
+       two or more directions goes to none).  The gate is the 2D twin's
+       (applied at the train's layer; ``gate_prob`` with disorder).
+    9. **Commit**: every flux leaves its source and enters its target.
+
+    Every other approximation is the 2D twin's (module docstring and
+    docs/relaxation.md sections 4 and 10): independent cells, the pushed
+    chain's hard sign test, the mean body, the step thrust's rounded
+    geometry, the stack gate applied once at the train's layer, and, with
+    disorder, Fenton-Wilkinson sums of an annealed field.  On binary states
+    at tau -> 0 (or sigma = 0) the step is the exact FRICTION3D step
+    wherever that has no random tie (``tests/test_twin3d.py``).
+
+    The line recursions of the four directions run stacked (one scan for
+    all four on a square layer, one per axis otherwise).  Args and static
+    flags as :func:`relaxed_friction_step`.  Not relaxed: glued cells and
+    the tilt test (the exact 3D rule has neither).
+    """
+    mu_g, mu_f = params["mu_grain"], params["mu_floor"]
+    temp = params["disorder"] if disorder else params["tau"]
+    mu_w = params.get("mu_wall", mu_f)
+    sol = None if solid is None or not np.any(solid) else np.asarray(solid, bool)
+    sol_f = jnp.zeros_like(p) if sol is None else jnp.asarray(sol, p.dtype)
+    fluxes = moore3d_flux(p, None if sol is None else jnp.asarray(sol))
+    grav_out = functools.reduce(jnp.add, fluxes)
+    grav_in = moore3d_inflow(fluxes)
+    vac = 1.0 - jnp.minimum(p + sol_f, 1.0)
+    free0 = jnp.maximum(vac - grav_in, 0.0)  # vacant and won by no gravity move
+
+    f, mu_cell = _soft_forces3d(jax.lax.stop_gradient(p) if detach_forces else p, sol, mu_g, mu_f, mu_w, k)
+    pushes = f.push
+    if step_thrust:
+        pushes = pushes + f.at_rest[None] * _step_thrusts_rounded(p, sol)
+    if disorder:
+        bodies = lambda ex, res, pu, rest, load: _bodies_disordered(ex, res, pu, rest, load, temp)
+    else:
+        bodies = lambda ex, res, pu, rest, load: _bodies(ex, pu, rest, load, temp)
+
+    # Per-direction arrays carry a leading axis of 4 (+x, -x, +y, -y).  In the lattice frame they are
+    # (4, nz, nx, ny); in the line views (``V``) the direction is +last, and directions of one shape are
+    # stacked so every line recursion runs once for all of them (one group on a square layer, else two).
+    dirs = [(1 + a, s) for a, s in DIRECTIONS_3D]  # (lattice axis, sign)
+    unit = [offset(3, ax, s) for ax, s in dirs]
+    groups = [[0, 1, 2, 3]] if p.shape[1] == p.shape[2] else [[0, 1], [2, 3]]
+
+    def V(a4, layer=False):
+        """Lattice frame (4, ...) -> the line views, one stacked array per group."""
+        d = [(ax - 1 if layer else ax, s) for ax, s in dirs]
+        return [jnp.stack([_view(a4[j], *d[j]) for j in g]) for g in groups]
+
+    def U(views, layer=False):
+        """Inverse of ``V``."""
+        d = [(ax - 1 if layer else ax, s) for ax, s in dirs]
+        flat = {j: v[i] for g, v in zip(groups, views) for i, j in enumerate(g)}
+        return jnp.stack([_unview(flat[j], *d[j]) for j in range(4)])
+
+    gm = lambda fn, *vs: [fn(*x) for x in zip(*vs)]  # apply per group
+    every = lambda a: jnp.broadcast_to(a, (4,) + a.shape)  # one lattice array for every direction
+    nxt = lambda a: _shift_x(a, 1, 0.0)  # the next cell in a view (towards the direction)
+    prv = lambda a: _shift_x(a, -1, 0.0)
+    opp = np.array([1, 0, 3, 2])
+    sign = jnp.asarray([1.0, -1.0, 1.0, -1.0], p.dtype).reshape(4, 1, 1, 1)
+
+    # 3. Bodies and proposing probabilities Pc(y) = rho beta (fire vac(y+1) + p(y+1) Pc(y+1)) (given the grain).
+    push_d = pushes[np.array([0, 0, 1, 1])] * sign  # the push towards each direction
+    pushed = (f.carry > 0) | (push_d > 0)
+    pi, beta, fire = zip(*gm(bodies, V(push_d - f.resist[None]), V(every(f.resist)), V(pushed), V(every(f.at_rest)),
+                              V(every(f.load))))
+    rho = V(jnp.where(pushed, f.rho[None], 0.0))
+    vac_v, p_v = V(every(vac)), V(every(p))
+    link = gm(jnp.multiply, pi, beta)
+
+    def proposing(fire_q):
+        return U(gm(lambda r, b, fq, va, pp: _affine(r * b * fq * nxt(va), r * b * nxt(pp), reverse=True),
+                    rho, beta, fire_q, vac_v, p_v))
+
+    # 4. Squeeze (conditional), then the proposing unsqueezed memberships M_x, M_y.
+    kill_sq = V(proposing(fire)[opp])
+    q_sq = gm(lambda ks, lk: _survival(ks, prv(lk)), kill_sq, link)
+    member = proposing(gm(jnp.multiply, fire, q_sq))
+    m_x = jnp.clip(member[0] + member[1], 0.0, 1.0)
+    m_y = jnp.clip(member[2] + member[3], 0.0, 1.0)
+    # 5. One direction: keep the axis the force points along (hard comparison of the expected scores).
+    score = [jnp.abs(pushes[a]) + f.carry[2 * a] + f.carry[2 * a + 1] for a in (0, 1)]
+    prefer_x = _prefer_prob(score[0] - score[1], f.resist, temp, disorder)
+    lose = jnp.stack([m_y * (1.0 - prefer_x)] * 2 + [m_x * prefer_x] * 2)
+    kill = gm(lambda ks, lo: 1.0 - (1.0 - ks) * (1.0 - lo), kill_sq, V(lose))
+    q = gm(lambda kk, lk: _survival(kk, prv(lk)), kill, link)
+
+    # 6. Acceptance: the target free of gravity winners, shared uniformly with the other directions' heads.
+    prop = U(gm(lambda lk, fi, qq: lk * fi * qq, link, fire, q))  # unconditional, proposing into y + e_d
+    rival = [neighbour(prop[j], tuple(-o for o in unit[j]), 0.0) for j in range(4)]  # at the target
+    share = jnp.stack([uniform_share([rival[i] for i in range(4) if i != j]) for j in range(4)])
+    acc = gm(lambda fi, qq, fs: fi * qq * nxt(fs), fire, q, V(free0[None] * share))
+
+    def trains(scale):
+        return U(gm(lambda s, lk, a: _affine(s * lk * a, s * lk, reverse=True), scale, link, acc))
+
+    # 7. The exclusivity guard.
+    avail = jnp.maximum(p - grav_out, 0.0)
+    total = jnp.sum(trains(V(every(jnp.ones_like(p)))), axis=0)
+    over = total > avail
+    r = jnp.where(over, avail / jnp.where(over, total, 1.0), 1.0)
+    t_d = trains(V(every(r)))
+    link_eff = U(link) * r[None]
+    heads = U(acc) * link_eff
+    head_in = functools.reduce(jnp.add, [neighbour(heads[j], tuple(-o for o in unit[j]), 0.0) for j in range(4)])
+
+    # 8. Carried stacks, bottom-up over layers.
+    idle = jnp.maximum(p - grav_out - jnp.sum(t_d, axis=0), 0.0)
+    free = jnp.maximum(free0 - head_in, 0.0)
+    gate = gate_prob(mu_g, mu_cell, temp) if disorder else (mu_g >= mu_cell).astype(p.dtype)
+    lunit = [u[1:] for u in unit]  # the directions as layer offsets
+
+    def layer(g, x):
+        idle_, free_, tr, gt, lk = x  # tr, lk: (4, nx, ny)
+        cand = idle_[None] * g
+        claim = [neighbour(cand[j], tuple(-o for o in lunit[j]), 0.0) for j in range(4)]  # at the end cell
+        unclaimed = jnp.stack([functools.reduce(jnp.multiply, [1.0 - claim[i] for i in range(4) if i != j])
+                               for j in range(4)])
+        c_v = V(cand, True)
+        ok = gm(lambda fu, lk_, tv, cv: _affine(nxt(fu) + (1.0 - lk_) * nxt(tv), nxt(cv), reverse=True),
+                V(free_[None] * unclaimed, True), V(lk, True), V(tr, True), c_v)
+        ks = U(gm(jnp.multiply, c_v, ok), True)
+        return tr * gt[None] + ks, ks
+
+    _, k_d = jax.lax.scan(layer, jnp.zeros((4,) + p.shape[1:], p.dtype),
+                          (idle, free, jnp.moveaxis(t_d, 0, 1), gate, jnp.moveaxis(link_eff, 0, 1)))
+    moves = t_d + jnp.moveaxis(k_d, 1, 0)
+
+    # 9. Commit.
+    out = grav_out + jnp.sum(moves, axis=0)
+    inflow = grav_in + functools.reduce(jnp.add, [neighbour(moves[j], tuple(-o for o in unit[j]), 0.0)
+                                                  for j in range(4)])
+    return p - out + inflow
+
+
 def check_relaxable(scene):
-    """Raise ``ValueError`` for a scene the relaxation does not cover."""
-    if scene.ndim != 2:
-        raise ValueError(f"scene {scene.name!r} is {scene.ndim}-D; the relaxation covers 2D scenes only")
+    """Raise ``ValueError`` for a scene the relaxation does not cover (2D and static 3D scenes are covered)."""
+    if scene.ndim not in (2, 3):
+        raise ValueError(f"scene {scene.name!r} is {scene.ndim}-D; the relaxation covers 2D and 3D scenes")
     if scene.pipe is not None:
         raise ValueError(f"scene {scene.name!r} has a lift schedule; the relaxation covers static scenes only")
     if scene.glued is not None or scene.tilt:
         raise ValueError(f"scene {scene.name!r} (glued cells or tilt) is not relaxed; use the exact CA")
 
 
-def relaxed_friction_run(scene, params, steps: int, *, checkpoint: bool = True, p0=None, detach_forces=False):
-    """``steps`` relaxed friction steps from the scene's grains (``lax.scan``, checkpointed per step)."""
+def relaxed_friction_run(scene, params, steps: int, *, checkpoint: bool = True, p0=None, detach_forces=False,
+                         disorder=False):
+    """``steps`` relaxed friction steps from the scene's grains (``lax.scan``, checkpointed per step).
+
+    ``disorder`` (static): the twin of the disordered rule, sigma ``params["disorder"]``
+    (:func:`relaxed_friction_step`)."""
     check_relaxable(scene)
     solid = scene.solid  # an all-False mask compiles no wall term (see relaxed_friction_step)
     p = jnp.asarray(scene.init, jnp.result_type(params["mu_floor"], jnp.float32)) if p0 is None else p0
 
     def body(q, _):
-        return relaxed_friction_step(q, params, solid, detach_forces=detach_forces), None
+        return relaxed_friction_step(q, params, solid, detach_forces=detach_forces, disorder=disorder), None
 
     if checkpoint:
         body = jax.checkpoint(body)
