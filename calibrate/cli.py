@@ -11,9 +11,9 @@ import numpy as np
 from calibrate import landscape
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import cma_fit, grid_fit, reachability_warning, relaxed_fit, score_fit
-from calibrate.estimators.gradcheck import gradient_check, plot_check, table
+from calibrate.estimators.gradcheck import estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
-from calibrate.report import build_report, summary_md
+from calibrate.report import build_report, load_gradchecks, summary_md
 from calibrate.targets import Target
 from jaxca.cli import OneLineParser, run_main
 from jaxca.paper import CREST_MM, MEASURED_MU
@@ -120,6 +120,8 @@ def run_report(args) -> dict:
         raise ValueError(f"--fits {args.fits}: no such folder")
     if args.gradcheck and not os.path.isdir(args.gradcheck):
         raise ValueError(f"--gradcheck {args.gradcheck}: no such folder")
+    if args.gradcheck:
+        load_gradchecks(args.gradcheck)  # a one-line refusal before any work
     return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits,
                         gradcheck_dir=args.gradcheck)
 
@@ -179,7 +181,10 @@ def run_gradcheck(args) -> dict:
         raise ValueError(f"--disorder must be > 0 for the check (at 0 the crest is a staircase), got {args.disorder}")
     if args.batch < 2 or args.max_seeds < args.batch:
         raise ValueError(f"need --batch >= 2 and --max-seeds >= --batch, got {args.batch}, {args.max_seeds}")
-    only = [o.strip() for o in args.only.split(",") if o.strip()] if args.only else None
+    only = [o.strip() for o in args.only.split(",") if o.strip()] if args.only is not None else None
+    known = sorted(estimators())
+    if only is not None and (not only or set(only) - set(known)):
+        raise ValueError(f"--only {args.only!r}: choose one or more of {', '.join(known)}")
     reuse = None
     if args.reuse:
         try:
@@ -187,6 +192,8 @@ def run_gradcheck(args) -> dict:
                 reuse = json.load(fh)
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"--reuse {args.reuse}: cannot read it ({e})") from None
+        if not isinstance(reuse, dict) or not all(k in reuse for k in ("rows", "summary", "wall_s")):
+            raise ValueError(f"--reuse {args.reuse}: not a gradient check result (no rows, summary and wall_s)")
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         if not os.access(args.out, os.W_OK):
@@ -248,8 +255,8 @@ def run_fit(args) -> dict:
     if args.disorder is not None:
         check_disorder(args.disorder)
         if args.method not in ("grid", "cma"):
-            raise ValueError(f"--disorder works with --method grid or cma (the exact CA); the {args.method} method's"
-                             " twin has no disordered form yet")
+            raise ValueError(f"--disorder works with --method grid or cma (the exact CA); the {args.method} fit"
+                             " does not use the disordered twin yet")
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
     warning = reachability_warning(target, scene)

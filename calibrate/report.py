@@ -247,15 +247,25 @@ def _plot_gradients(a_err, a_bias, grads):
     a_bias.set_title("gradient estimators: bias and standard error", fontsize=9)
 
 
+GRADCHECK_KEYS = ("summary", "default", "sigma", "scene", "h", "max_seeds")
+
+
 def load_gradchecks(folder) -> dict:
-    """``{"2": result, "3": result}`` from ``gradcheck_2d.json`` / ``gradcheck_3d.json`` in ``folder`` (those present)."""
+    """``{"2": result, "3": result}`` from ``gradcheck_2d.json`` / ``gradcheck_3d.json`` in ``folder``.
+
+    ``ValueError`` (one line) for a folder with neither, or a file that is not a gradient check's JSON."""
     out = {}
     for dim in ("2", "3"):
         path = os.path.join(folder, f"gradcheck_{dim}d.json")
         if os.path.exists(path):
-            with open(path) as fh:
-                g = json.load(fh)
-            out[dim] = {k: g[k] for k in ("summary", "default", "sigma", "scene", "h", "max_seeds")}
+            try:
+                with open(path) as fh:
+                    g = json.load(fh)
+                out[dim] = {k: g[k] for k in GRADCHECK_KEYS}
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"{path}: not a gradient check result ({type(e).__name__}: {e})") from None
+    if not out:
+        raise ValueError(f"{folder}: holds neither gradcheck_2d.json nor gradcheck_3d.json")
     return out
 
 
@@ -302,7 +312,8 @@ def summary_md(rep) -> str:
             f = lambda v, spec: "-" if v is None else format(v, spec)
             lines.append(f"| {k} | {e['scored']} | {f(e['sign_ok'], '.0%')} | {f(e['median_rel_err'], '.0%')} |"
                          f" {f(e['rms_bias'], '.1f')} | {f(e['rms_sem'], '.1f')} | {e['wall_s_per_point']:.2f} |")
-        lines.append(f"\nDefault (fastest meeting >= 90 % signs and <= 30 % median error): {g['default'] or 'none'}.")
+        lines.append(f"\nDefault (best accuracy per second among those meeting >= 90 % signs and <= 30 % median error):"
+                     f" {g['default'] or 'none'}.")
     lines += ["", "## Stability suite", "", "| case | result | detail |", "|---|---|---|"]
     for r in rep["stability"]:
         lines.append(f"| {r['case']} | {'pass' if r['ok'] else 'FAIL'} | {r['detail']} |")
@@ -311,6 +322,7 @@ def summary_md(rep) -> str:
 
 def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=True, fits_dir=None,
                  gradcheck_dir=None) -> dict:
+    gradients = load_gradchecks(gradcheck_dir) if gradcheck_dir else None  # checked before any work
 
     cfg = QUICK if quick else FULL
     scene = SMALL if quick else default_scene()
@@ -330,8 +342,8 @@ def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=Tru
     rep["calibration"] = calibration_curves(scene, target, cfg["fit_scale"], progress=False, fits_dir=fits_dir)
     rep["calibration_source"] = fits_dir or "run here"
     say(f"calibration done, {time.perf_counter() - t0:.0f} s")
-    if gradcheck_dir:
-        rep["gradients"] = load_gradchecks(gradcheck_dir)
+    if gradients:
+        rep["gradients"] = gradients
     rep["stability"] = run_suite(quick=quick)
     say(f"stability suite done, {time.perf_counter() - t0:.0f} s")
     rep["wall_s"] = time.perf_counter() - t0

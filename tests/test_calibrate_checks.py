@@ -61,13 +61,27 @@ def test_landscape_grid_and_plateau():
 @pytest.mark.parametrize("argv, word", [
     (["--disorder", "0"], "disorder"), (["--disorder", "nan"], "disorder"), (["--h", "0.5"], "h must be"),
     (["--batch", "1"], "batch"), (["--reuse", "/no/such/file.json"], "reuse"), (["--dim", "4"], "dim"),
-    (["--only", "nope", "--max-seeds", "2", "--batch", "2"], "estimator"),
+    (["--only", "nope", "--max-seeds", "2", "--batch", "2"], "--only"), (["--only", ","], "--only"),
 ])
-def test_gradcheck_cli_bad_input_is_one_line_and_costs_no_work(argv, word, capsys):
+def test_gradcheck_cli_bad_input_is_one_line_and_costs_no_work(argv, word, capsys, tmp_path):
     from calibrate.cli import main
 
+    out = tmp_path / "never"
     with pytest.raises(SystemExit) if word == "dim" else contextlib.nullcontext():
-        code = main(["gradcheck", "--quiet", *argv])
+        code = main(["gradcheck", "--quiet", "--out", str(out), *argv])
         assert code == 2
     err = capsys.readouterr().err.strip()
     assert word in err and len(err.splitlines()) == 1
+    assert not out.exists()  # refused before anything was written
+
+
+def test_report_refuses_a_gradcheck_folder_without_results(capsys, tmp_path):
+    from calibrate.cli import main
+
+    (tmp_path / "gradcheck_2d.json").write_text("[1, 2]")
+    for folder in (tmp_path / "empty", tmp_path):
+        folder.mkdir(exist_ok=True)
+        assert main(["report", "--quiet", "--out", str(tmp_path / "rep"), "--gradcheck", str(folder)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "gradcheck" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "rep").exists()

@@ -137,3 +137,32 @@ def test_3d_twin_jacobian_and_pathwise_forward_on_the_small_3d_scene():
     assert pw["unsettled"] == 0 and ev["settled"][0] == 1.0
     assert pw["width_mm"] == pytest.approx(float(ev["width_mm"][0]), abs=1e-3)
     assert pw["height_mm"] == pytest.approx(float(ev["height_mm"][0]), abs=1e-3)
+
+
+@pytest.mark.slow
+def test_one_disordered_twin_step_is_nearer_the_exact_disordered_expectation_than_the_hard_twin(rng):
+    """One step from a binary pile: quenched and annealed disorder coincide, so the exact rule's mean over
+    1024 fields is the target.  The disordered twin (sigma 0.3) must be nearer it than the same twin at
+    sigma 0 (hard thresholds), summed over 30 random piles: a check of the excess, M and Q wiring."""
+    from jaxca import scenes
+    from jaxca.engine import State, make_step
+    from jaxca.rules.friction import FRICTION_DISORDER
+
+    nz, nx = 8, 16
+    scene = scenes.Scene("r", np.zeros((nz, nx), bool), np.zeros((nz, nx), bool))
+    exact = jax.jit(jax.vmap(make_step(scene, FRICTION_DISORDER), in_axes=(None, 0, None)))
+    twin = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disorder=True))
+    keys = jax.random.split(jax.random.key(3), 1024)
+    soft = hard = 0.0
+    for _ in range(30):
+        occ = np.zeros((nz, nx), bool)
+        c = rng.integers(3, 13)
+        for x in range(nx):
+            occ[: max(0, int(rng.integers(2, nz)) - abs(x - c)), x] = True
+        mu = {"mu_grain": float(rng.choice([0.3, 0.6, 0.9])), "mu_floor": float(rng.choice([0.1, 0.2, 0.43])),
+              "mu_wall": 0.43}
+        want = np.asarray(exact(State(jnp.asarray(occ), jnp.int32(0)), keys, {**mu, "disorder": 0.3}).occ).mean(0)
+        p = jnp.asarray(occ, jnp.float32)
+        soft += np.abs(np.asarray(twin(p, {**mu, "disorder": 0.3})) - want).sum()
+        hard += np.abs(np.asarray(twin(p, {**mu, "disorder": 0.0})) - want).sum()
+    assert soft < hard, (soft, hard)

@@ -89,7 +89,7 @@ def test_3d_moore_fluxes_are_the_exact_expectation_on_binary_states(rng):
         assert float(jnp.abs(jnp.where(WALLS, p, 0.0)).max()) < 1e-6
 
 
-@pytest.mark.parametrize("walls", [False, True], ids=["open", "walls"])
+@pytest.mark.parametrize("walls", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["open", "walls"])
 def test_binary_cold_relaxed_step_is_the_exact_step(rng, walls):
     """tau -> 0 (and, with walls, sigma = 0 with disorder) on binary states: the 3D twin's step is every
     deterministic exact step.
@@ -149,6 +149,7 @@ def test_huge_friction_is_the_relaxed_3d_moore_rule(rng):
 TINY = scenes.cylinder3d(diameter=5, height=4, margin=3)
 
 
+@pytest.mark.slow  # 40 s: the 3D twin's gradient compiled under debug_nans (the default tier keeps the 2D one)
 def test_static_3d_scene_run_and_gradients_finite_under_debug_nans():
     """A static 3D scene runs (mass, bounds); gradients of the soft 3D crest through the run at sigma 0 to 3, and
     through one step at cold and hot tau, are finite at mu 0 and 1e6 (every branch of exceed_prob, gate_prob, the

@@ -8,8 +8,9 @@ quenched fields, at theta - h and theta + h.  Per member the paired
 difference ``(q(theta + h) - q(theta - h)) / 2h`` of the crest width and
 height ``q``; the entry is their mean and its standard error their spread.
 Seeds are added in batches (new keys each batch) until every entry that is
-clearly non-zero has ``sem <= REL_SEM`` of its value, or ``max_seeds`` is
-reached.  An entry with ``|FD| < 3 sem`` at the largest ensemble is
+has ``sem <= REL_SEM`` of its value, or ``max_seeds`` is reached (an entry
+that is 0 never gets there, so in practice most points run to
+``max_seeds``).  An entry with ``|FD| < 3 sem`` at the largest ensemble is
 reported but not scored.
 
 **Estimators** (each of d width / d theta and d height / d theta, mm per
@@ -34,9 +35,11 @@ as for the others.  Each estimator's bias (estimate - FD), its own standard
 error (the variance; 0 for the deterministic twin), and its wall time per
 point after warm-up are recorded; the score per estimator is the fraction of
 scored entries with the right sign and the median relative error
-``|estimate - FD| / |FD|``.  The default gradient is the fastest estimator
-that meets the issue's bar (>= 90 % signs right, median relative error <=
-30 %), if any does.
+``|estimate - FD| / |FD|``; an estimate within ``ZERO_REL`` of |FD| of 0
+has no sign and counts as wrong.  The default gradient is, among the
+estimators that meet the issue's bar (>= 90 % signs right, median relative
+error <= 30 %), the one with the best accuracy per second (1 / (median
+relative error x seconds per gradient)), if any meets it.
 
 ``python -m calibrate gradcheck [--dim 2|3] [--out DIR]`` runs it and
 writes ``gradcheck_<dim>d.json``, ``.md`` and ``.png`` (estimate against FD).
@@ -63,6 +66,8 @@ POINTS_3D = ({"mu_grain": 0.4, "mu_floor": 0.43}, {"mu_grain": 0.48, "mu_floor":
 """The 3D points: around the mu_grain where the 3D disordered crest meets 155 x 30 mm (FINDINGS section 6)."""
 REF_KEYS = ("fd", "sem", "seeds", "scored", "converged", "edge_hit", "unsettled")
 """The fields of a reference entry (kept in each row)."""
+ZERO_REL = 1e-3
+"""An estimate within this fraction of |FD| of 0 has no sign."""
 REL_SEM = 0.10
 """The reference's target: sem at most this fraction of the FD's value."""
 CLEAR = 3.0
@@ -100,7 +105,7 @@ def _summary(d):
     return float(d.mean()), sem
 
 
-def reference(points, *, h=0.05, sigma=SIGMA, batch=128, max_seeds=1024, seed=0, scene=None, progress=True):
+def reference(points, *, h=0.05, sigma=SIGMA, batch=128, max_seeds=512, seed=0, scene=None, progress=True):
     """The adaptive CRN finite-difference reference (module docstring): ``{(i, name, quantity): entry}``.
 
     Each entry: ``fd``, ``sem``, ``seeds``, ``scored`` (|fd| >= 3 sem) and
@@ -143,6 +148,18 @@ def reference(points, *, h=0.05, sigma=SIGMA, batch=128, max_seeds=1024, seed=0,
     return out
 
 
+def score_entry(v, sem, ref):
+    """One estimate against its reference entry: value, sem, bias, ``sign_ok`` and ``rel_err`` (None unscored).
+
+    An estimate with ``|v| <= ZERO_REL |FD|`` has no sign (rounding noise
+    around 0 is not a direction) and its sign counts as wrong."""
+    fd = ref["fd"]
+    signed = abs(v) > ZERO_REL * abs(fd)
+    return {"value": v, "sem": sem, "bias": v - fd,
+            "sign_ok": bool(signed and np.sign(v) == np.sign(fd)) if ref["scored"] else None,
+            "rel_err": float(abs(v - fd) / abs(fd)) if ref["scored"] else None}
+
+
 def _timed(fn, warm):
     if not warm:
         fn()  # warm-up: compile (once per estimator: mu and sigma are traced)
@@ -151,8 +168,8 @@ def _timed(fn, warm):
     return r, time.perf_counter() - t
 
 
-def estimators(dim):
-    """``{name: fn(scene, point, sigma, seed) -> {name: ([dW, dH], [semW, semH])}}`` for the scene's dimension."""
+def estimators():
+    """``{name: fn(scene, point, sigma, seed) -> {name: ([dW, dH], [semW, semH])}}`` (2D and 3D scenes)."""
     from calibrate.estimators.coupled import coupled_gradient
     from calibrate.estimators.pathwise import pathwise_gradient
     from calibrate.estimators.relaxed import relaxed_gradient
@@ -191,7 +208,7 @@ def estimators(dim):
     return {"fd_small": fd_small, "score": score, "twin": twin, "pathwise": pathwise, "coupled": coupled}
 
 
-def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_seeds=1024, seed=0,
+def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_seeds=512, seed=0,
                    target: Target = EXPERIMENT, scene=None, only=None, reuse=None, progress=True) -> dict:
     """Run the check (module docstring); returns a JSON-able dict: ``rows``, ``summary``, ``default``.
 
@@ -205,12 +222,16 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
         raise ValueError(f"dim must be 2 or 3, got {dim!r}")
     if not (0 < sigma) or not np.isfinite(sigma):
         raise ValueError(f"the check needs a disorder width sigma > 0, got {sigma}")
+    if not (np.isfinite(h) and 0 < h < 0.1):
+        raise ValueError(f"h must be in (0, 0.1), got {h}")
     if batch < 2 or max_seeds < batch:
         raise ValueError(f"need batch >= 2 and max_seeds >= batch, got {batch}, {max_seeds}")
     scene = scene or (default_scene() if dim == 2 else small_scene(3))
     points = list(points or (GRID_2D if dim == 2 else POINTS_3D))
-    ests = estimators(scene.ndim)
-    if only:
+    ests = estimators()
+    if only is not None:
+        if not only:
+            raise ValueError(f"no estimator given; choose from {sorted(ests)}")
         unknown = set(only) - set(ests)
         if unknown:
             raise ValueError(f"unknown estimator(s) {sorted(unknown)}; choose from {sorted(ests)}")
@@ -220,6 +241,8 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
     setup = {"dim": scene.ndim, "scene": {"name": scene.name, "shape": list(scene.shape),
                                           "grains": int(scene.n_grains)},
              "points": points, "sigma": sigma, "h": h, "batch": batch, "max_seeds": max_seeds, "seed": seed}
+    if reuse is not None and not (isinstance(reuse, dict) and all(k in reuse for k in ("rows", "summary", "wall_s"))):
+        raise ValueError("reuse: not a gradient check result (a JSON object with rows, summary and wall_s)")
     reused = reuse is not None and all(reuse.get(k) == v for k, v in setup.items())
     if reused:
         ref = {(i, r["coefficient"], r["quantity"]): {k: r[k] for k in REF_KEYS}
@@ -233,6 +256,7 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
                         progress=progress)
         t_ref = time.perf_counter() - t0
     say(f"reference done: {t_ref:.0f} s")
+    t_est0 = time.perf_counter()
     est_seed = seed + 10 ** 6  # keys the reference never uses
     rows = []
     costs = {k: [] for k in ests}
@@ -248,37 +272,59 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
                 row = {"point": pt, "coefficient": n, "quantity": q, **r}
                 for name in ests:
                     v, s = got[name][n][0][qi], got[name][n][1][qi]
-                    row[name] = {"value": float(v), "sem": float(s), "bias": float(v - r["fd"]),
-                                 "sign_ok": bool(np.sign(v) == np.sign(r["fd"])) if r["scored"] else None,
-                                 "rel_err": float(abs(v - r["fd"]) / abs(r["fd"])) if r["scored"] else None}
+                    row[name] = score_entry(float(v), float(s), r)
                 rows.append(row)
     kept = {}
     if reused:  # estimators of the earlier run that were not run again keep their columns and costs
         kept = {k: v for k, v in reuse["summary"].items() if k not in ests}
         for row, old in zip(rows, reuse["rows"]):
             row.update({k: old[k] for k in kept})
-    summary = {k: dict(v) for k, v in kept.items()}
-    for name in ests:
+    summary = summarize(rows, list(kept) + list(ests),
+                        {**{k: v["wall_s_per_point"] for k, v in kept.items()},
+                         **{k: float(np.mean(v)) for k, v in costs.items()}})
+    default = choose_default(summary)
+    t_est = time.perf_counter() - t_est0
+    return {**setup, "rel_sem_target": REL_SEM, "target": [target.width_mm, target.height_mm], "rows": rows,
+            "summary": summary, "default": default,
+            "wall_s": {"reference": t_ref, "estimators": t_est, "total": t_ref + t_est}}
+
+
+def summarize(rows, names, cost_s):
+    """Per estimator over the scored rows: signs right, median relative error, rms bias and sem, cost."""
+    summary = {}
+    for name in names:
         scored = [r[name] for r in rows if r["scored"]]
         signs = [e["sign_ok"] for e in scored]
         rel = [e["rel_err"] for e in scored]
-        summary[name] = {
-            "scored": len(scored),
-            "sign_ok": float(np.mean(signs)) if signs else None,
-            "median_rel_err": float(np.median(rel)) if rel else None,
-            "rms_bias": float(np.sqrt(np.mean([e["bias"] ** 2 for e in scored]))) if scored else None,
-            "rms_sem": float(np.sqrt(np.mean([e["sem"] ** 2 for e in scored]))) if scored else None,
-            "wall_s_per_point": float(np.mean(costs[name])),
-        }
-        s = summary[name]
+        s = {"scored": len(scored),
+             "sign_ok": float(np.mean(signs)) if signs else None,
+             "median_rel_err": float(np.median(rel)) if rel else None,
+             "rms_bias": float(np.sqrt(np.mean([e["bias"] ** 2 for e in scored]))) if scored else None,
+             "rms_sem": float(np.sqrt(np.mean([e["sem"] ** 2 for e in scored]))) if scored else None,
+             "wall_s_per_point": float(cost_s[name])}
         s["meets_bar"] = bool(s["sign_ok"] is not None and s["sign_ok"] >= SIGN_BAR and s["median_rel_err"] <= REL_BAR)
         # Accuracy per second: 1 / (median relative error x seconds per gradient).
         s["accuracy_per_s"] = (1.0 / max(s["median_rel_err"], 1e-9) / s["wall_s_per_point"]
                                if s["median_rel_err"] is not None else None)
+        summary[name] = s
+    return summary
+
+
+def choose_default(summary):
+    """The estimator with the best accuracy per second among those meeting the bar, or None."""
     passing = [k for k in summary if summary[k]["meets_bar"]]
-    default = max(passing, key=lambda k: summary[k]["accuracy_per_s"]) if passing else None
-    return {**setup, "rel_sem_target": REL_SEM, "target": [target.width_mm, target.height_mm], "rows": rows,
-            "summary": summary, "default": default, "wall_s": {"reference": t_ref, "total": time.perf_counter() - t0}}
+    return max(passing, key=lambda k: summary[k]["accuracy_per_s"]) if passing else None
+
+
+def rescore(result):
+    """Score a stored result again with this module's rules (the values, sems and costs as measured)."""
+    names = list(result["summary"])
+    for row in result["rows"]:
+        for k in names:
+            row[k] = score_entry(row[k]["value"], row[k]["sem"], row)
+    result["summary"] = summarize(result["rows"], names, {k: v["wall_s_per_point"] for k, v in result["summary"].items()})
+    result["default"] = choose_default(result["summary"])
+    return result
 
 
 def table(result) -> str:
@@ -307,7 +353,8 @@ def table(result) -> str:
         lines.append(f"| {k} | {s['scored']} | {f(s['sign_ok'], '.0%')} | {f(s['median_rel_err'], '.0%')} |"
                      f" {f(s['rms_bias'], '.1f')} | {f(s['rms_sem'], '.1f')} | {s['wall_s_per_point']:.2f} |"
                      f" {'yes' if s['meets_bar'] else 'no'} |")
-    lines += ["", f"Default gradient (fastest estimator meeting the bar): {result['default'] or 'none meets it'}."]
+    lines += ["", "Default gradient (best accuracy per second among the estimators meeting the bar of >= 90 % signs"
+                  f" right and <= 30 % median error): {result['default'] or 'none meets it'}."]
     return "\n".join(lines)
 
 

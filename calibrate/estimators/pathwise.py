@@ -100,6 +100,8 @@ def pathwise_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds
     check_relaxable(scene)
     if seeds < 2:
         raise ValueError(f"the pathwise estimator needs >= 2 seeds (for its standard error), got {seeds}")
+    if steps < 2:
+        raise ValueError(f"the pathwise estimator needs steps >= 2 (to tell a settled member), got {steps}")
     p = resolve_params(scene, rule_for(scene, True), {"disorder": 0.2, **params}, 1)
     theta = {k: v[0] for k, v in p.items()}
     if not float(theta["disorder"]) > 0:

@@ -9,6 +9,11 @@ weights)::
 
     fire = sigmoid((E - tol) / tau)
 
+or, for the disordered rule (``disorder=True``, parameter ``disorder`` =
+sigma instead of tau), the probability that the disordered threshold is
+exceeded (:func:`exceed_prob`, docs/relaxation.md section 10), so the
+temperature follows from sigma.
+
 On binary ``p`` and as ``tau -> 0`` each formula reduces to the exact rule's
 deterministic moves (``tests/test_relax_friction.py`` checks one step
 against the exact step on random binary configurations without random
@@ -43,7 +48,8 @@ ties).  ``docs/relaxation.md`` derives each line; in order:
    survives (no grain squeezed between a rightward and a leftward body).
 4. **Carried stacks** -- bottom-up over rows: an idle grain on a sliding
    grain (gated by mu_grain >= the body's contact mu, exactly: a hard step
-   in mu that the gradient does not see) is carried
+   in mu that the gradient does not see; with disorder the probability
+   :func:`gate_prob` that one site's draw beats the other's) is carried
    with probability ``cand(x) ok(x)``, ``ok`` the probability that its run
    ends at a free cell not claimed from the other side.
 5. **Commit** -- the source loses exactly what the target gains (mass to
@@ -217,7 +223,10 @@ def _bodies(excess, pushed, rest_p, load, tau):
     return pi, beta, fire
 
 
-# ---------------------------------------------------------------- disorder (docs/relaxation.md section 8)
+# ---------------------------------------------------------------- disorder (docs/relaxation.md section 10)
+SIGMA_MIN = 1e-12
+"""A disorder width below this is the hard gate of :func:`gate_prob` (finite derivatives in float32)."""
+
 M_MIN = 1e-6
 """A body whose mean resist is below this many grain weights is frictionless: the hard test ``e > 0``
 (keeps ``e / M`` and its derivative finite in float32)."""
@@ -263,10 +272,11 @@ def gate_prob(mu_g, contact, sigma):
     ``ln f_1 - ln f_2 ~ N(0, 2 sigma^2)``, so ``P = Phi(ln(mu_g / contact) /
     (sigma sqrt 2))``: 1/2 on a grain-on-grain body, where the exact rule
     compares two sites' draws of the same mu.  At sigma 0 the hard gate
-    ``mu_g >= contact``; a zero contact mu always passes.
+    ``mu_g >= contact`` (also below ``SIGMA_MIN``); a zero contact mu always passes.
     """
     hard = (mu_g >= contact).astype(contact.dtype)
-    ok = (contact > 0) & (mu_g > 0) & (sigma > 0)
+    # sigma below SIGMA_MIN is the hard gate: sigma^2 would underflow and the derivative in sigma overflow.
+    ok = (contact > 0) & (mu_g > 0) & (sigma > SIGMA_MIN)
     sig = jnp.where(sigma > 0, sigma, 1.0)
     r = jnp.log(jnp.where(ok, mu_g, 1.0)) - jnp.log(jnp.where(ok, contact, 1.0))
     return jnp.where(ok, jax.scipy.special.ndtr(r / (sig * np.sqrt(2.0))), hard)
@@ -280,7 +290,7 @@ def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
     with :func:`exceed_prob` of its best body (itself plus the carried end
     part before it), and a grain belongs to the body with the probability
     that the end part from it (plus the best part before it) beats its
-    friction.  ``docs/relaxation.md`` section 8.
+    friction.  ``docs/relaxation.md`` section 10.
     """
     a = jnp.where(pushed, excess, 0.0)
     c = jnp.where(pushed, resist, 0.0)
