@@ -278,7 +278,7 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
     if reused:  # estimators of the earlier run that were not run again keep their columns and costs
         kept = {k: v for k, v in reuse["summary"].items() if k not in ests}
         for row, old in zip(rows, reuse["rows"]):
-            row.update({k: old[k] for k in kept})
+            row.update({k: score_entry(old[k]["value"], old[k]["sem"], row) for k in kept})  # today's rules
     summary = summarize(rows, list(kept) + list(ests),
                         {**{k: v["wall_s_per_point"] for k, v in kept.items()},
                          **{k: float(np.mean(v)) for k, v in costs.items()}})
