@@ -13,7 +13,7 @@ from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import cma_fit, grid_fit, reachability_warning, relaxed_fit, score_fit
 from calibrate.estimators.gradcheck import estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
-from calibrate.report import build_report, load_gradchecks, summary_md
+from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
 from jaxca.cli import OneLineParser, run_main
 from jaxca.paper import CREST_MM, MEASURED_MU
@@ -120,8 +120,6 @@ def run_report(args) -> dict:
         raise ValueError(f"--fits {args.fits}: no such folder")
     if args.gradcheck and not os.path.isdir(args.gradcheck):
         raise ValueError(f"--gradcheck {args.gradcheck}: no such folder")
-    if args.gradcheck:
-        load_gradchecks(args.gradcheck)  # a one-line refusal before any work
     return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits,
                         gradcheck_dir=args.gradcheck)
 

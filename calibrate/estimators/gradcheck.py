@@ -177,8 +177,7 @@ def estimators():
 
     def fd_small(scene, pt, sigma, seed, seeds=16, h=0.05):
         d, _ = paired_fd([pt], h=h, sigma=sigma, seeds=seeds, seed=seed, scene=scene)
-        return {n: ([_summary(d[(0, n, q)])[0] for q in QUANTITIES], [_summary(d[(0, n, q)])[1] for q in QUANTITIES])
-                for n in NAMES}
+        return {n: tuple(map(list, zip(*(_summary(d[(0, n, q)]) for q in QUANTITIES)))) for n in NAMES}
 
     def twin(scene, pt, sigma, seed, steps=150):
         r = relaxed_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "disorder": sigma}, steps=steps)
