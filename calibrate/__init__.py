@@ -8,8 +8,10 @@
   along exact paths (:mod:`~calibrate.estimators.pathwise`), score-function
   (:mod:`~calibrate.estimators.score`) and coupled paths
   (:mod:`~calibrate.estimators.coupled`);
-* :mod:`calibrate.fit` -- the fits: relaxed (default), score, grid and
-  CMA-ES, each validated on the exact CA; their loops in
+* :mod:`calibrate.fit` -- the fits: newton (the main job: Gauss-Newton on
+  the exact disordered CA, with the one-cell range of mu from
+  :mod:`calibrate.fit.uncertainty`), relaxed, score, grid and CMA-ES, each
+  validated on the exact CA; their loops in
   :mod:`calibrate.fit.loops` (optax for the gradient methods, ask/tell for the
   others), their result in :mod:`calibrate.fit.result`, their figures in
   :mod:`calibrate.plots`;
@@ -19,9 +21,9 @@
   time, and the stability suite;
 * ``python -m calibrate {fit,gradcheck,landscape,report}`` -- the command line.
 """
-from calibrate.fit import FitResult, cma_fit, grid_fit, relaxed_fit, score_fit
+from calibrate.fit import FitResult, cma_fit, grid_fit, newton_fit, relaxed_fit, score_fit
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target, relative_errors
 
-__all__ = ["EXPERIMENT", "FitResult", "Target", "cma_fit", "grid_fit", "loss", "relative_errors", "relaxed_fit",
-           "score_fit"]
+__all__ = ["EXPERIMENT", "FitResult", "Target", "cma_fit", "grid_fit", "loss", "newton_fit", "relative_errors",
+           "relaxed_fit", "score_fit"]

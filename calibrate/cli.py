@@ -10,7 +10,8 @@ import numpy as np
 
 from calibrate import landscape
 from calibrate.judge import crest_at, default_scene, small_scene
-from calibrate.fit import cma_fit, grid_fit, reachability_warning, relaxed_fit, score_fit
+from calibrate.fit import DISORDER, cma_fit, grid_fit, newton_fit, reachability_warning, relaxed_fit, score_fit
+from calibrate.fit.uncertainty import range_text
 from calibrate.estimators.gradcheck import estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
@@ -40,16 +41,16 @@ def build_parser():
     f.add_argument("--target-height-mm", type=float, default=CREST_MM[1], help="crest height to match (Table 3)")
     f.add_argument("--width-weight", type=float, default=1.0, help="loss weight of the width error")
     f.add_argument("--height-weight", type=float, default=1.0, help="loss weight of the height error")
-    f.add_argument("--dim", type=int, choices=(2, 3), default=2,
+    f.add_argument("--dim", type=int, choices=(2, 3), default=3,
                    help="2: the 21 x 14 section of the pipe (Fig. 9); 3: the whole pipe on a cubic lattice of 3.5 mm"
                    " cells (4,662 grains, 14 x 55 x 55; width = mean deposit diameter in mm)")
     f.add_argument("--small", action="store_true",
                    help="the small test scene (2D: an 11 x 8 cylinder; 3D: a 7-cell disc 5 layers high), for a quick try")
-    f.add_argument("--method", choices=("relaxed", "score", "grid", "cma"), default=None,
-                   help="relaxed: Adam with the relaxed model's Jacobian and the exact CA's residual; score: Adam on"
-                   " the score-function gradient; grid: gradient-free grid search on the exact CA; cma: CMA-ES on the"
-                   " exact CA (needs the 'cma' package).  Default: relaxed in 2D, grid in 3D (the relaxation is 2D"
-                   " only; score works in 3D too)")
+    f.add_argument("--method", choices=("newton", "relaxed", "score", "grid", "cma"), default="newton",
+                   help="newton: Gauss-Newton on the exact disordered CA, its Jacobian from common-random-number"
+                   " finite differences (the main job); relaxed: Adam with the 2D relaxed model's Jacobian and the"
+                   " exact CA's residual; score: Adam on the score-function gradient; grid: gradient-free grid search"
+                   " on the exact CA; cma: CMA-ES on the exact CA (needs the 'cma' package)")
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
     f.add_argument("--start-mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="starting mu_grain (Table 4)")
     f.add_argument("--start-mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="starting mu_floor (Table 4)")
@@ -58,10 +59,16 @@ def build_parser():
     f.add_argument("--popsize", type=int, default=8, help="cma: candidates per generation")
     f.add_argument("--sigma", type=float, default=1.0, help="cma: initial step size in sigmoid-bounded units")
     f.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
-                   help="grid, cma: fit the exact CA with quenched friction disorder of width SIGMA (each site's mu"
-                        " times exp(SIGMA xi - SIGMA^2/2)); not the CMA-ES step size, which is --sigma (default:"
-                        " none, the paper's rule)")
-    f.add_argument("--iters", type=int, default=None, help="Adam steps (relaxed, default 20; score, default 10),"
+                   help="newton, grid, cma: fit the exact CA with quenched friction disorder of width SIGMA (each"
+                        " site's mu times exp(SIGMA xi - SIGMA^2/2)), fixed during the fit; not the CMA-ES step"
+                        f" size, which is --sigma (default: {DISORDER:g} for newton, none -- the paper's rule -- for"
+                        " grid and cma)")
+    f.add_argument("--fd-step", type=float, default=None, help="newton: finite-difference step in mu (forward steps"
+                   " while far, central differences of this half width near the fit; default 0.05)")
+    f.add_argument("--max-step", type=float, default=None, help="newton: trust region, the largest change of a"
+                   " coefficient per iteration (default 0.4)")
+    f.add_argument("--iters", type=int, default=None, help="Gauss-Newton steps (newton, default 8), Adam steps"
+                   " (relaxed, default 20; score, default 10),"
                    " refinement rounds (grid, default 3) or generations (cma, default 8)")
     f.add_argument("--lr", type=float, default=0.1, help="relaxed, score: Adam learning rate (sigmoid-bounded units)")
     f.add_argument("--tau-start", type=float, default=None, help="relaxed, score: initial temperature in grain"
@@ -72,9 +79,9 @@ def build_parser():
                    help="relaxed: take the loss residual from the exact CA (default) or from the relaxed crest")
     f.add_argument("--steps", type=int, default=150, help="relaxed, score: fixed horizon of every run")
     f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
-    f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (exact"
-                   " checks of relaxed, members of score, grid points, cma candidates); default 32; with --dim 3,"
-                   " 2 (grid, cma) or 8 (score)")
+    f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (newton's"
+                   " points, exact checks of relaxed, members of score, grid points, cma candidates); 2D: 16"
+                   " (newton) or 32; 3D: 8 (newton, score) or 2 (grid, cma)")
     f.add_argument("--validate-seeds", type=int, default=None, help="ensemble size of the final exact check"
                    " (default 256; 64 with --dim 3)")
     _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
@@ -106,10 +113,15 @@ def build_parser():
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     rp.add_argument("--out", default="docs/report", help="folder for error_vs_runtime.png, report.json, report.md")
     rp.add_argument("--quick", action="store_true", help="small scene and tiny sizes (under 2 minutes)")
-    rp.add_argument("--fits", default=None, help="read the calibration fits from DIR/real_<method>/fit.json"
-                    " (docs/calibration/run.py writes them) instead of running them")
+    rp.add_argument("--fits", default=None, help="read the 2D calibration fits from DIR/real_<method>/fit.json"
+                    " (docs/calibration/run.py writes them) instead of running them, and the 3D ones from"
+                    " DIR/real3d_<method>/fit.json (docs/calibration/run3d.py; without --fits the 3D fits are left"
+                    " out)")
     rp.add_argument("--gradcheck", default=None, metavar="DIR", help="add the gradient estimators' bias, sem and"
                     " cost from DIR/gradcheck_2d.json and gradcheck_3d.json (calibrate gradcheck writes them)")
+    rp.add_argument("--reuse", default=None, metavar="JSON", help="keep the measured sections (exact ensemble,"
+                    " relaxed model, score estimator, stability) of an earlier report.json and read only the fits"
+                    " and gradient checks again (seconds; the report says so)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
     rp.add_argument("--quiet", action="store_true", help="no progress on stderr")
     return p
@@ -120,8 +132,10 @@ def run_report(args) -> dict:
         raise ValueError(f"--fits {args.fits}: no such folder")
     if args.gradcheck and not os.path.isdir(args.gradcheck):
         raise ValueError(f"--gradcheck {args.gradcheck}: no such folder")
+    if args.reuse and args.quick:
+        raise ValueError("--reuse keeps an earlier report's measurements; --quick would measure again (give one)")
     return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits,
-                        gradcheck_dir=args.gradcheck)
+                        gradcheck_dir=args.gradcheck, reuse=args.reuse)
 
 
 def _report_text(args, out) -> str:
@@ -216,16 +230,21 @@ def _tau(args, start, end):
     return (t0, t1)
 
 
-DIM_DEFAULTS = {2: {"method": "relaxed", "points": 7, "seeds": 32, "validate_seeds": 256},
-                3: {"method": "grid", "points": 5, "seeds": {"score": 8, None: 2}, "validate_seeds": 64}}
+DIM_DEFAULTS = {2: {"points": 7, "seeds": {"newton": 16, None: 32}, "validate_seeds": 256},
+                3: {"points": 5, "seeds": {"score": 8, "newton": 8, None: 2}, "validate_seeds": 64}}
 """Defaults that depend on --dim (a dict picks by the method, None for the others): a 3D exact run costs about
 30 times a 2D one (docs/3d/README.md); a 3D score fit's leave-one-out baseline needs a few members (about 60 s
-an iteration at 8)."""
+an iteration at 8); a 3D newton point's diameter has a sem near 0.2 mm at 8 members, a 2D width about 1 mm at 16
+(member std 3 to 6 mm)."""
+
+METHOD_FLAGS = {"fd_step": ("newton",), "max_step": ("newton",), "tau_start": ("relaxed", "score"),
+                "tau_end": ("relaxed", "score")}
+"""Flags that only one method reads: refused with the others (a flag that does nothing is an error)."""
 
 
 def fill_dim_defaults(args):
     """Set the options left ``None`` on the command line from :data:`DIM_DEFAULTS` (in place; returns ``args``)."""
-    for name, value in DIM_DEFAULTS[args.dim].items():  # "method" first: the others may depend on it
+    for name, value in DIM_DEFAULTS[args.dim].items():
         if isinstance(value, dict):
             value = value.get(args.method, value[None])
         if getattr(args, name) is None:
@@ -250,11 +269,19 @@ def run_fit(args) -> dict:
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
+    for name, methods in METHOD_FLAGS.items():
+        if getattr(args, name) is not None and args.method not in methods:
+            raise ValueError(f"--{name.replace('_', '-')} is a {' or '.join(methods)} option; the {args.method} fit"
+                             " does not read it")
+    for name, hi in (("fd_step", 0.2), ("max_step", 1.4)):  # 2 h fits in every coefficient's box
+        v = getattr(args, name)
+        if v is not None and not (np.isfinite(v) and 0 < v <= hi):
+            raise ValueError(f"--{name.replace('_', '-')} must be in (0, {hi:g}], got {v}")
     if args.disorder is not None:
         check_disorder(args.disorder)
-        if args.method not in ("grid", "cma"):
-            raise ValueError(f"--disorder works with --method grid or cma (the exact CA); the {args.method} fit"
-                             " does not use the disordered twin yet")
+        if args.method not in ("newton", "grid", "cma"):
+            raise ValueError(f"--disorder works with --method newton, grid or cma (the exact CA); the {args.method}"
+                             " fit does not use the disordered twin yet")
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
     warning = reachability_warning(target, scene)
@@ -267,7 +294,11 @@ def run_fit(args) -> dict:
                   scene=scene)
     if args.resume and args.method not in ("relaxed", "score"):
         raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
-    if args.method == "grid":
+    if args.method == "newton":
+        res = newton_fit(target, names, iters=args.iters or 8, seeds=args.seeds, h=args.fd_step or 0.05,
+                         max_step=args.max_step or 0.4, disorder=DISORDER if args.disorder is None else args.disorder,
+                         **common)
+    elif args.method == "grid":
         res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds,
                        disorder=args.disorder, **common)
     elif args.method == "cma":
@@ -307,6 +338,23 @@ def _text(args, out) -> str:
         f"  {out['simulator_calls']} compiled ensemble runs, {out['ensemble_members']} members,"
         f" {out['wall_s']:.1f} s",
     ]
+    fitted = out["grid"]["names"]
+    rng = out.get("uncertainty") or {}
+    def said(n):  # what the one-cell range says of coefficient n, if anything
+        if n not in rng or rng[n]["identified"]:
+            return ""
+        return ", no mu gets the crest within one cell" if rng[n]["low"] is None else ", not identified by the crest"
+
+    lines.append("  against the measured mu (Table 4): " + ", ".join(
+        f"{n} {out['mu'][n]:.3f} vs {MEASURED_MU[n]:g} ({out['mu'][n] - MEASURED_MU[n]:+.3f}{said(n)})"
+        for n in fitted))
+    if out.get("uncertainty"):
+        lines.append("  one-cell range (the Jacobian and the validation's sem; docs: calibrate/fit/uncertainty.py):")
+        lines += ["    " + ln for ln in range_text(out["uncertainty"], fitted).splitlines()]
+    if out.get("members_to_one_cell") is not None:
+        lines.append(f"  the search's crest was first within one cell after {out['members_to_one_cell']} exact members")
+    if out.get("stop"):
+        lines.append(f"  {out['stop']}")
     if out.get("warning"):
         lines.append(f"  WARNING: {out['warning']}")
     if out["exact"]["edge_hit_fraction"] > 0:

@@ -34,6 +34,10 @@ def plot_fit(result, target, path):
         ax.plot(it, [row.mu[n] for row in result.trajectory], "o-", ms=3, label=n)
     for j, n in enumerate(names):
         ax.axhline(MEASURED_MU[n], color=f"C{j}", lw=1, ls=":", label=f"{n} measured (Table 4)")
+        r = (result.uncertainty or {}).get(n)
+        if r and r["low"] is not None:
+            ax.axhspan(r["low"], r["high"], color=f"C{j}", alpha=0.15,
+                       label=f"{n}: crest within one cell" + ("" if r["identified"] else " (not identified)"))
     ax.set_xlabel("iteration")
     ax.set_ylabel("mu")
     ax.grid(alpha=0.3)
@@ -41,6 +45,9 @@ def plot_fit(result, target, path):
     ax.set_title("coefficients")
     ax = axes[2]
     w, h = result.exact["width_mm"], result.exact["height_mm"]
+    if result.trajectory:
+        ax.plot([r.width_mm for r in result.trajectory], [r.height_mm for r in result.trajectory], ".-", color="0.6",
+                lw=0.8, ms=4, label="search crest per iteration")
     ax.errorbar([w["mean"]], [h["mean"]], xerr=[2 * w["sem"]], yerr=[2 * h["sem"]], fmt="s", color="C1",
                 label=f"exact CA at fit ({result.exact['seeds']} seeds, +-2 sem)")
     ax.plot([target.width_mm], [target.height_mm], "k*", ms=14, label="target")

@@ -164,10 +164,43 @@ def calibration_curves(scene, target, scale, progress, fits_dir=None):
     return out
 
 
+FITS_3D = ("newton", "grid", "cma")
+"""The 3D fits the report compares, read from ``DIR/real3d_<method>/fit.json`` (``docs/calibration/run3d.py``)."""
+
+
+def calibration3d(fits_dir, target):
+    """The 3D fits on the disordered model: exact crest error against wall time and against exact member-runs.
+
+    Each iteration's error is the distance of the search's own exact
+    ensemble crest (few seeds) from the target; ``final_error_mm`` is the
+    validated one.  Without ``fits_dir`` every method is skipped (a 3D fit
+    costs minutes; the report does not run them).
+    """
+    out = {}
+    for name in FITS_3D:
+        path = os.path.join(fits_dir, f"real3d_{name}", "fit.json") if fits_dir else None
+        if path is None or not os.path.exists(path):
+            out[name] = {"skipped": f"no {path}" if path else "3D fits are read from --fits DIR"
+                         " (docs/calibration/run3d.py writes DIR/real3d_<method>/fit.json)"}
+            continue
+        with open(path) as fh:
+            d = json.load(fh)
+        n = len(d["grid"]["names"])
+        w = np.array([r[n + 1] for r in d["trajectory"]])
+        h = np.array([r[n + 2] for r in d["trajectory"]])
+        out[name] = {"wall_s": list(map(float, d["iteration_wall_s"])), "members": d.get("iteration_members"),
+                     "error_mm": np.hypot(w - target.width_mm, h - target.height_mm).tolist(),
+                     "final_error_mm": float(np.hypot(*d["exact"]["error_mm"].values())),
+                     "total_wall_s": d["wall_s"], "ensemble_members": d["ensemble_members"],
+                     "members_to_one_cell": d.get("members_to_one_cell"), "mu": d["mu"], "exact": d["exact"],
+                     "simulator_calls": d["simulator_calls"], "source": path}
+    return out
+
+
 def plot(rep, path):
     from jaxca.plotting import plt  # deferred: matplotlib is heavy and only the figure needs it
 
-    fig, ax = plt.subplots(2, 3, figsize=(16, 8.5), constrained_layout=True)
+    fig, ax = plt.subplots(2, 4, figsize=(21, 8.5), constrained_layout=True)
     a = ax[0, 0]
     e = rep["exact"]
     t = [r["wall_s"] for r in e]
@@ -211,12 +244,32 @@ def plot(rep, path):
     a.set_title(f"calibration to {rep['target'][0]:g} x {rep['target'][1]:g} mm", fontsize=9)
     a.legend(fontsize=8)
     _plot_gradients(ax[0, 2], ax[1, 2], rep.get("gradients", {}))
+    _plot_3d(ax[0, 3], ax[1, 3], rep.get("calibration3d", {}), rep["target"])
     for a in ax.ravel():
         a.grid(alpha=0.3, which="both")
     fig.suptitle(f"error against run time ({rep['machine']['summary']})", fontsize=10)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _plot_3d(a_wall, a_members, fits, target):
+    """The 3D fits: exact crest error against cumulative wall time (top) and exact member-runs (bottom)."""
+    shown = {k: c for k, c in fits.items() if "skipped" not in c}
+    for a, key, label in ((a_wall, "wall_s", "cumulative wall time (s)"),
+                          (a_members, "members", "cumulative exact member-runs")):
+        for name, c in shown.items():
+            if c.get(key):
+                a.semilogy(c[key], np.maximum(c["error_mm"], 1e-2), "o-", ms=3,
+                           label=f"{name} (validated {c['final_error_mm']:.1f} mm)")
+        a.axhline(3.5, color="k", lw=0.8, ls="--", label="one cell (3.5 mm)")
+        a.set_xlabel(label)
+        a.set_ylabel("exact-CA crest error (mm)")
+        a.legend(fontsize=7)
+        if not shown:
+            a.text(0.5, 0.5, "no 3D fits (report --fits DIR)", ha="center", va="center", transform=a.transAxes)
+    a_wall.set_title(f"3D calibration to {target[0]:g} x {target[1]:g} mm (disordered rule)", fontsize=9)
+    a_members.set_title("3D calibration: error against exact member-runs", fontsize=9)
 
 
 def _plot_gradients(a_err, a_bias, grads):
@@ -279,8 +332,12 @@ def summary_md(rep) -> str:
     m = rep["machine"]
     lines = [f"# Error against run time{' (quick)' if rep['quick'] else ''}", "",
              f"Machine: {m['platform']}, {m['cpus']} cores, Python {m['python']}, JAX {m['jax']},"
-             f" devices {', '.join(m['devices'])}. Scene: {rep['scene']}. Total {rep['wall_s']:.0f} s.", "",
-             "## Exact ensemble", "", "| seeds | width mm (sem) | height mm (sem) | wall s |", "|---|---|---|---|"]
+             f" devices {', '.join(m['devices'])}. Scene: {rep['scene']}. Total {rep['wall_s']:.0f} s.", ""]
+    if rep.get("reused_from"):
+        lines += [f"The exact-ensemble, relaxed-model, score-estimator and stability sections are reused from"
+                  f" `{rep['reused_from']}` (`calibrate report --reuse`), measured then on the machine above;"
+                  " the calibration and gradient sections are read from their fits and checks again.", ""]
+    lines += ["## Exact ensemble", "", "| seeds | width mm (sem) | height mm (sem) | wall s |", "|---|---|---|---|"]
     for r in rep["exact"]:
         lines.append(f"| {r['seeds']} | {r['width_mm']:.2f} ({r['width_sem']:.3f}) | {r['height_mm']:.2f}"
                      f" ({r['height_sem']:.3f}) | {r['wall_s']:.2f} |")
@@ -303,6 +360,22 @@ def summary_md(rep) -> str:
             continue
         mu = ", ".join(f"{k} {v:.3f}" for k, v in c["mu"].items() if k != "mu_wall")
         lines.append(f"| {name} | {c['final_error_mm']:.1f} | {c['total_wall_s']:.0f} | {c['simulator_calls']} | {mu} |")
+    c3 = rep.get("calibration3d", {})
+    if c3:
+        lines += ["", "## Calibration, 3D (the disordered rule; exact members include the validation)", "",
+                  "| method | exact crest at the fit mm (sem) | error width / height mm | wall s | exact members |"
+                  " members to one cell | mu |", "|---|---|---|---|---|---|---|"]
+        for name, c in c3.items():
+            if "skipped" in c:
+                lines.append(f"| {name} | skipped: {c['skipped']} | | | | | |")
+                continue
+            e = c["exact"]
+            mu = ", ".join(f"{k} {v:.3f}" for k, v in c["mu"].items() if k != "mu_wall")
+            first = "never" if c["members_to_one_cell"] is None else str(c["members_to_one_cell"])
+            lines.append(f"| {name} | {e['width_mm']['mean']:.1f} ({e['width_mm']['sem']:.2f}) x"
+                         f" {e['height_mm']['mean']:.1f} ({e['height_mm']['sem']:.2f}) |"
+                         f" {e['error_mm']['width']:+.1f} / {e['error_mm']['height']:+.1f} |"
+                         f" {c['total_wall_s']:.0f} | {c['ensemble_members']} | {first} | {mu} |")
     for dim, g in sorted(rep.get("gradients", {}).items()):
         lines += ["", f"## Gradient estimators, {dim}D (sigma {g['sigma']}, scene {g['scene']['name']}"
                       f" {g['scene']['shape']}; against exact CRN finite differences, `calibrate gradcheck`)", "",
@@ -320,9 +393,43 @@ def summary_md(rep) -> str:
     return "\n".join(lines) + "\n"
 
 
+REUSED = ("quick", "scene", "mu", "machine", "exact", "relaxed", "score", "stability", "wall_s")
+"""What ``--reuse`` takes from an earlier report.json: every section the report measures itself."""
+
+
+def load_reuse(path) -> dict:
+    """The measured sections of an earlier ``report.json`` (:data:`REUSED`); a one-line ``ValueError`` otherwise."""
+    try:
+        with open(path) as fh:
+            old = json.load(fh)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"--reuse {path}: cannot read it ({e})") from None
+    missing = [k for k in REUSED if not isinstance(old, dict) or k not in old]
+    if missing:
+        raise ValueError(f"--reuse {path}: not a report.json (no {', '.join(missing)})")
+    return {k: old[k] for k in REUSED}
+
+
 def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=True, fits_dir=None,
-                 gradcheck_dir=None) -> dict:
+                 gradcheck_dir=None, reuse=None) -> dict:
+    """Measure everything and write ``out_dir``; ``reuse`` (a report.json) keeps its measured sections.
+
+    With ``reuse`` only the fits (from ``fits_dir``) and the gradient checks
+    (from ``gradcheck_dir``) are read again: seconds instead of minutes; the
+    report says which sections were reused (``reused_from``).
+    """
     gradients = load_gradchecks(gradcheck_dir) if gradcheck_dir else None  # checked before any work
+    old = load_reuse(reuse) if reuse else None
+    if old is not None:
+        rep = dict(old, target=[target.width_mm, target.height_mm], reused_from=str(reuse))
+        scene = SMALL if old["quick"] else default_scene()
+        rep["calibration"] = calibration_curves(scene, target, (QUICK if old["quick"] else FULL)["fit_scale"],
+                                                progress=False, fits_dir=fits_dir)
+        rep["calibration_source"] = fits_dir or "run here"
+        rep["calibration3d"] = calibration3d(fits_dir, target)
+        if gradients:
+            rep["gradients"] = gradients
+        return _write(rep, out_dir)
 
     cfg = QUICK if quick else FULL
     scene = SMALL if quick else default_scene()
@@ -341,12 +448,17 @@ def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=Tru
     say(f"score estimator done, {time.perf_counter() - t0:.0f} s")
     rep["calibration"] = calibration_curves(scene, target, cfg["fit_scale"], progress=False, fits_dir=fits_dir)
     rep["calibration_source"] = fits_dir or "run here"
+    rep["calibration3d"] = calibration3d(fits_dir, target)
     say(f"calibration done, {time.perf_counter() - t0:.0f} s")
     if gradients:
         rep["gradients"] = gradients
     rep["stability"] = run_suite(quick=quick)
     say(f"stability suite done, {time.perf_counter() - t0:.0f} s")
     rep["wall_s"] = time.perf_counter() - t0
+    return _write(rep, out_dir)
+
+
+def _write(rep, out_dir):
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "report.json"), "w") as fh:
         json.dump(rep, fh, indent=2)

@@ -269,64 +269,104 @@ print(f"{ev['members']} members in one run, {ev['wall_s']:.1f} s (compile includ
 
 NOTEBOOKS["04_calibration"] = [
     md("""
-# 04 - Calibration: fitting mu to a crest
+# 04 - Calibration: the 3D gradient fit, its uncertainty, and the baselines
 
-The loss is the squared relative error of the crest width and height. Two
-estimators are shown:
+The main job (`make run`, `python -m calibrate fit`) fits mu_grain and mu_floor of the
+3D friction rule with quenched friction disorder (sigma 0.2, fixed) to the measured
+155 x 30 mm crest. The paper's deterministic threshold makes the crest a staircase in
+mu; the disorder makes it move smoothly, so a gradient means something
+(`docs/friction-model.md` section 11).
 
-* **grid** - the gradient-free baseline: the exact CA on a grid of mu (one compiled
-  ensemble per round), refined around the best point;
-* **relaxed** - optax Adam with the Jacobian of the differentiable twin (the
-  soft-probability relaxation of the friction rule) applied to the exact CA's
-  residual.
+The fit is **Gauss-Newton on the exact CA**: each iteration runs the current mu and
+finite-difference points 0.05 around it in one compiled ensemble with common random
+numbers, so the crest and its Jacobian both come from the exact CA (near the fit, the
+central difference that `calibrate gradcheck` verified; forward steps on half the members
+while the trust region still clips the step). optax clips the step to the trust region.
+The fitted mu is then judged on the exact CA with fresh seeds, and its **one-cell
+range** is the set of mu whose linearised crest stays within one cell of the target,
+two sem inside (`calibrate/fit/uncertainty.py`).
 
-Every fit ends on the exact CA at the fitted mu, on fresh seeds. With `FULL = False`
-the notebook fits a small scene to a synthetic crest made by the exact CA at a known
-mu, so you can see whether a method finds it; `FULL = True` fits the rice pipe to the
-measured 155 x 30 mm."""),
+With `FULL = False` the notebook fits the small 3D scene to a synthetic crest made by
+the exact CA at a known mu, so you can see whether the range holds the truth;
+`FULL = True` fits the rice pipe to the measured 155 x 30 mm (about 5 minutes)."""),
     code(SETUP),
     code('''
 from calibrate.judge import crest_at, default_scene, small_scene
-from calibrate.fit import grid_fit, relaxed_fit
+from calibrate.fit import DISORDER, grid_fit, newton_fit
+from calibrate.fit.uncertainty import range_text
 from calibrate.plots import plot_fit
 from calibrate.targets import EXPERIMENT, Target
 
 if FULL:
-    scene, target, truth = default_scene(), EXPERIMENT, None
+    scene, target, truth = default_scene(3), EXPERIMENT, None
 else:
-    scene = small_scene()
-    truth = {"mu_grain": 0.6, "mu_floor": 0.3}
-    made = crest_at([truth], seeds=64, scene=scene)
+    scene = small_scene(3)
+    truth = {"mu_grain": 0.62, "mu_floor": 0.43}
+    made = crest_at([truth], seeds=64, seed=99, scene=scene, disorder=DISORDER)
     target = Target(float(made["width_mm"][0]), float(made["height_mm"][0]))
-print(f"scene {scene.shape}; target {target.width_mm:.2f} x {target.height_mm:.2f} mm; truth {truth}")'''),
+print(f"scene {scene.shape}, {scene.n_grains} grains; target {target.width_mm:.2f} x {target.height_mm:.2f} mm;"
+      f" truth {truth}; sigma {DISORDER}")'''),
     code('''
-g = grid_fit(target, scene=scene, points=5, rounds=2, seeds=32 if FULL else 8, validate_seeds=256 if FULL else 32,
-             progress=False)
-display(Image(filename=plot_fit(g, target, "fit_grid.png")))
-print("grid:", {k: round(v, 3) for k, v in g.mu.items()}, "exact error (mm):", g.exact["error_mm"])'''),
-    code('''
-r = relaxed_fit(target, scene=scene, iters=20 if FULL else 5, check_seeds=32 if FULL else 8,
-                validate_seeds=256 if FULL else 32, steps=150 if FULL else 60, progress=False)
-display(Image(filename=plot_fit(r, target, "fit_relaxed.png")))
-print("relaxed:", {k: round(v, 3) for k, v in r.mu.items()}, "exact error (mm):", r.exact["error_mm"])'''),
+r = newton_fit(target, scene=scene, validate_seeds=64, progress=False)
+display(Image(filename=plot_fit(r, target, "fit_newton.png")))
+e = r.exact
+print(f"newton: mu_grain {r.mu['mu_grain']:.3f}, mu_floor {r.mu['mu_floor']:.3f} after {r.iterations} iterations"
+      f" ({r.stop or 'budget used'})")
+print(f"exact CA at the fit ({e['seeds']} fresh seeds): {e['width_mm']['mean']:.2f} +- {e['width_mm']['sem']:.2f} x"
+      f" {e['height_mm']['mean']:.2f} +- {e['height_mm']['sem']:.2f} mm; error {e['error_mm']['width']:+.2f} /"
+      f" {e['error_mm']['height']:+.2f} mm")
+print(range_text(r.uncertainty, ("mu_grain", "mu_floor")))
+print(f"{r.members} exact member-runs ({r.members_to_one_cell} until the search crest was within one cell),"
+      f" {r.wall_s:.1f} s")'''),
     md("""
-## Reading the result
+## Is the range right? A profile of the exact crest
 
-The reported crest is the exact CA's at the fitted mu, with its standard error.
-The loss landscape (right panel of the grid fit) shows the plateaus of the lattice:
-where it is flat, mu is not identifiable from the crest. On the small scene the
-plateaus are wide, so a method can match the synthetic crest within a fraction of a
-cell at a mu well away from the truth: the crest is recovered, the coefficients need
-not be. `docs/calibration/`
-holds the full-size fits to the rice crest, `python -m calibrate fit --help` lists
-every option."""),
+The range comes from a straight line through the fit. The profile below runs the exact
+CA along mu_grain around the fit (mu_floor held), with the target and one cell marked:
+where the measured crest leaves the band is where the range should end. mu_floor's
+range reaches both bounds of the box: the crest does not move by a cell over the
+whole box, so the crest does not identify mu_floor (in 3D it barely moves the
+deposit at all)."""),
     code('''
-print("truth:", truth)
-for name, res in (("grid", g), ("relaxed", r)):
+g = r.uncertainty["mu_grain"]
+if g["low"] is None:  # no mu keeps the crest within one cell: profile around the fit instead
+    g = dict(g, low=r.mu["mu_grain"], high=r.mu["mu_grain"])
+xs = np.linspace(max(0.1, g["low"] - 0.1), min(1.5, g["high"] + 0.1), 7)
+prof = crest_at([dict(r.mu, mu_grain=float(x)) for x in xs], seeds=32 if FULL else 16, seed=5, scene=scene)
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+for ax, q, t in zip(axes, ("width", "height"), (target.width_mm, target.height_mm)):
+    ax.errorbar(xs, prof[f"{q}_mm"], yerr=2 * prof[f"{q}_sem"], fmt="o-", ms=3, label="exact CA (+-2 sem)")
+    ax.axhspan(t - CELL_MM, t + CELL_MM, color="0.85", label="target +- one cell")
+    ax.axvspan(g["low"], g["high"], color="C2", alpha=0.2, label="one-cell range of mu_grain")
+    if truth:
+        ax.axvline(truth["mu_grain"], color="k", ls=":", label="true mu_grain")
+    ax.set_xlabel("mu_grain")
+    ax.set_ylabel(f"crest {q} (mm)")
+    ax.legend(fontsize=7)
+plt.show()'''),
+    md("""
+## Against the gradient-free baseline, on the same target
+
+The grid search runs the same exact disordered CA. What matters is the exact crest
+error against the exact member-runs each method spent (the validation not counted)."""),
+    code('''
+gr = grid_fit(target, scene=scene, points=5, rounds=2, seeds=2 if FULL else 8, validate_seeds=64,
+              disorder=DISORDER, progress=False)
+for name, res in (("newton", r), ("grid", gr)):
     e = res.exact
-    print(f"{name:8s} mu_grain {res.mu['mu_grain']:.3f}, mu_floor {res.mu['mu_floor']:.3f}")
-    print(f"{name:8s} width {e['width_mm']['mean']:.2f} +- {e['width_mm']['sem']:.2f} mm, height"
-          f" {e['height_mm']['mean']:.2f} +- {e['height_mm']['sem']:.2f} mm ({e['seeds']} seeds), {res.wall_s:.1f} s")'''),
+    print(f"{name:7s} mu_grain {res.mu['mu_grain']:.3f}, mu_floor {res.mu['mu_floor']:.3f}: exact error"
+          f" {e['error_mm']['width']:+.2f} / {e['error_mm']['height']:+.2f} mm; {res.members - e['seeds']} search"
+          f" member-runs (first within one cell after {res.members_to_one_cell}); {res.wall_s:.1f} s")
+summary = os.path.join(ROOT, "docs", "calibration", "summary3d.json")
+if os.path.exists(summary):
+    print("\\nfull size, the rice pipe to 155 x 30 mm (docs/calibration/run3d.py):")
+    for name, d in json.load(open(summary)).items():
+        if "exact" not in d:  # the profile and sigma entries are not fits
+            continue
+        e = d["exact"]
+        print(f"{name:22s} error {e['error_mm']['width']:+5.1f} / {e['error_mm']['height']:+5.1f} mm,"
+              f" {d['ensemble_members']:4d} member-runs, first within one cell after {d['members_to_one_cell']},"
+              f" {d['wall_s']:.0f} s")'''),
 ]
 
 NOTEBOOKS["05_error_vs_runtime"] = [
@@ -361,6 +401,11 @@ display(Image(filename=os.path.join(src, "error_vs_runtime.png")))'''),
 * **Calibration to 155 x 30 mm**: the exact CA's crest error (mm) at each fit
   method's iterates against cumulative wall time; the dashed line is one cell.
   No 2D method gets below about 14 mm.
+* **3D calibration** (right column): the 3D fits on the disordered rule (sigma 0.2),
+  the main job's Gauss-Newton fit against the grid and CMA-ES baselines on the same
+  target, their exact crest error against wall time (top) and against the exact
+  member-runs they spent (bottom). Each point is the search's own few-seed exact
+  crest; the legend gives the validated error on 64 fresh seeds.
 
 The numbers behind each panel:"""),
     code('''
@@ -371,7 +416,14 @@ for row in rep["relaxed"][:4]:
     print(f"relaxed tau {row['tau']:g}, {row['steps']} steps: width bias {row['bias_width_mm']:+.1f} mm,"
           f" value+gradient {row['grad_s']:.3f} s")
 for row in rep["score"]["rows"]:
-    print(f"score  {row['seeds']:5d} seeds: rmse vs finite differences {row['rmse_vs_fd']:.3f}, {row['wall_s']:.1f} s")'''),
+    print(f"score  {row['seeds']:5d} seeds: rmse vs finite differences {row['rmse_vs_fd']:.3f}, {row['wall_s']:.1f} s")
+for name, c in rep.get("calibration3d", {}).items():
+    if "skipped" in c:
+        print(f"3D {name}: skipped ({c['skipped']})")
+        continue
+    e = c["exact"]["error_mm"]
+    print(f"3D {name:7s}: validated error {e['width']:+.1f} / {e['height']:+.1f} mm, {c['total_wall_s']:.0f} s,"
+          f" {c['ensemble_members']} exact member-runs, first within one cell after {c['members_to_one_cell']}")'''),
 ]
 
 NOTEBOOKS["06_3d"] = [
@@ -425,8 +477,12 @@ if os.path.exists(fr):
     for key, label in (("measured_mu", "jaxca 3D friction, measured mu"), ("fitted_mu", "jaxca 3D friction, 3D fit")):
         if key in friction:
             rows.append((label, friction[key]["diameter_mm"]["mean"], friction[key]["height_mm"]["mean"]))
-fits = [("jaxca 2D friction, 2D fit (relaxed)", os.path.join(ROOT, "docs", "calibration", "real_relaxed")),
-        ("jaxca 3D friction, 3D fit of mu_grain", os.path.join(d3, "fit_mu_grain"))]
+cal = os.path.join(ROOT, "docs", "calibration")
+fits = [("jaxca 2D friction, 2D fit (relaxed)", os.path.join(cal, "real_relaxed")),
+        ("jaxca 3D friction, 3D fit of mu_grain", os.path.join(d3, "fit_mu_grain")),
+        ("jaxca 3D, sigma 0.2, Gauss-Newton fit", os.path.join(cal, "real3d_newton")),
+        ("jaxca 3D, sigma 0.2, grid fit", os.path.join(cal, "real3d_grid")),
+        ("jaxca 3D, sigma 0.2, CMA-ES fit", os.path.join(cal, "real3d_cma"))]
 for label, folder in fits:
     if os.path.exists(os.path.join(folder, "fit.json")):
         e = json.load(open(os.path.join(folder, "fit.json")))["exact"]
@@ -437,6 +493,42 @@ for png in ("profiles_friction.png", "profiles.png"):
     if os.path.exists(os.path.join(d3, png)):
         display(Image(filename=os.path.join(d3, png)))
         break'''),
+    md("""
+## The 3D gradient fit against the baselines (full size, committed results)
+
+With friction disorder (sigma 0.2) the 3D crest moves smoothly with mu_grain, and the
+main job's Gauss-Newton fit reaches the measured crest. The figure is the fit's record
+(`docs/calibration/real3d_newton/fit.png`); below it, each method's exact crest error
+against the exact member-runs it spent, from `docs/calibration/summary3d.json`
+(`docs/calibration/run3d.py`)."""),
+    code('''
+png = os.path.join(cal, "real3d_newton", "fit.png")
+if os.path.exists(png):
+    display(Image(filename=png))
+summary = os.path.join(cal, "summary3d.json")
+if os.path.exists(summary):
+    s3 = json.load(open(summary))
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for name in ("real3d_newton", "real3d_grid", "real3d_cma"):
+        if name not in s3:
+            continue
+        d = json.load(open(os.path.join(cal, name, "fit.json")))
+        n = len(d["grid"]["names"])
+        err = [np.hypot(r[n + 1] - 155.0, r[n + 2] - 30.0) for r in d["trajectory"]]
+        ax.semilogy(d["iteration_members"], np.maximum(err, 1e-2), "o-", ms=3,
+                    label=f"{d['method']}: validated {np.hypot(*d['exact']['error_mm'].values()):.1f} mm")
+    ax.axhline(CELL_MM, color="k", lw=0.8, ls="--", label="one cell")
+    ax.set_xlabel("cumulative exact member-runs (search)")
+    ax.set_ylabel("exact crest error (mm)")
+    ax.legend(fontsize=8)
+    plt.show()
+    for name, d in s3.items():
+        if "mu" not in d or "exact" not in d:  # the profile and sigma entries are not fits
+            continue
+        u = d.get("uncertainty") or {}
+        g = u.get("mu_grain") or {}
+        extra = f"; mu_grain one-cell range {g['low']:.3f} to {g['high']:.3f}" if g.get("low") is not None else ""
+        print(f"{name:22s} mu_grain {d['mu']['mu_grain']:.3f}, mu_floor {d['mu']['mu_floor']:.3f}{extra}")'''),
 ]
 
 

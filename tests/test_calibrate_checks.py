@@ -85,3 +85,35 @@ def test_report_refuses_a_gradcheck_folder_without_results(capsys, tmp_path):
         err = capsys.readouterr().err.strip()
         assert "gradcheck" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "rep").exists()
+
+
+def test_report_reuse_keeps_the_measurements_and_reads_the_3d_fits_again(capsys, tmp_path):
+    """--reuse: the measured sections of a report.json are kept bit for bit; the 3D fit comes from its fit.json."""
+    import json
+    import os
+    import shutil
+
+    from calibrate.cli import main
+
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs")
+    old = os.path.join(root, "report", "report.json")
+    fits = tmp_path / "fits"
+    shutil.copytree(os.path.join(root, "calibration", "real3d_newton"), fits / "real3d_newton")
+    out = tmp_path / "rep"
+    assert main(["report", "--quiet", "--reuse", old, "--fits", str(fits), "--out", str(out)]) == 0
+    rep, prev = json.loads((out / "report.json").read_text()), json.load(open(old))
+    for key in ("exact", "relaxed", "score", "stability", "machine", "wall_s"):
+        assert rep[key] == prev[key]
+    fit = json.loads((fits / "real3d_newton" / "fit.json").read_text())
+    c = rep["calibration3d"]["newton"]
+    assert c["exact"] == fit["exact"] and c["members_to_one_cell"] == fit["members_to_one_cell"]
+    assert "skipped" in rep["calibration3d"]["cma"] and all("skipped" in v for v in rep["calibration"].values())
+    assert "reused from" in (out / "report.md").read_text() and (out / "error_vs_runtime.png").stat().st_size > 20_000
+    capsys.readouterr()
+    for argv, word in ((["--reuse", str(tmp_path / "nope.json")], "--reuse"),
+                       (["--reuse", str(out / "report.md")], "--reuse"),
+                       (["--reuse", old, "--quick"], "--quick")):
+        assert main(["report", "--quiet", "--out", str(tmp_path / "rep2"), *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert word in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "rep2").exists()

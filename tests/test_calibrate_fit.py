@@ -128,7 +128,8 @@ def test_fit_cli_writes_json_and_plot(tmp_path):
     import json
 
     out = tmp_path / "o"
-    assert main(["fit", "--quiet", "--method", "relaxed", "--iters", "1", "--seeds", "4", "--validate-seeds", "8",
+    assert main(["fit", "--quiet", "--dim", "2", "--method", "relaxed", "--iters", "1", "--seeds", "4",
+                 "--validate-seeds", "8",
                  "--steps", "60", "--out", str(out), "--json"]) == 0
     d = json.loads((out / "fit.json").read_text())
     for key in ("mu", "exact", "loss_history", "iterations", "wall_s", "method"):
@@ -143,7 +144,7 @@ def test_fit_cli_dim3_has_the_2d_json_and_validates_on_the_exact_3d_ca(tmp_path)
     out2, out3 = tmp_path / "d2", tmp_path / "d3"
     common = ["fit", "--quiet", "--small", "--method", "grid", "--points", "2", "--iters", "1", "--seeds", "2",
               "--json"]
-    assert main(common + ["--validate-seeds", "4", "--out", str(out2)]) == 0
+    assert main(common + ["--dim", "2", "--validate-seeds", "4", "--out", str(out2)]) == 0
     assert main(common + ["--dim", "3", "--validate-seeds", "4", "--out", str(out3)]) == 0
     d2, d3 = (json.loads((o / "fit.json").read_text()) for o in (out2, out3))
     assert set(d2) == set(d3)  # the same JSON in 2D and 3D
@@ -172,7 +173,8 @@ def test_fit_cli_dim3_score_fits_with_the_stochastic_3d_rule(tmp_path):
 
 
 @pytest.mark.parametrize("argv, method, seeds", [
-    ([], "relaxed", 32), (["--dim", "3"], "grid", 2), (["--dim", "3", "--method", "cma"], "cma", 2),
+    ([], "newton", 8), (["--dim", "2"], "newton", 16), (["--dim", "2", "--method", "relaxed"], "relaxed", 32),
+    (["--dim", "3", "--method", "grid"], "grid", 2), (["--dim", "3", "--method", "cma"], "cma", 2),
     (["--dim", "3", "--method", "score"], "score", 8), (["--dim", "3", "--method", "score", "--seeds", "5"], "score", 5),
 ])
 def test_fit_defaults_depend_on_dim_and_method(argv, method, seeds):

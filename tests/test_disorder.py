@@ -171,7 +171,7 @@ def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys)
     from calibrate.cli import main as cal_main
     from calibrate.judge import crest_at
 
-    argv = ["fit", "--small", "--method", "grid", "--disorder", "0.2", "--points", "3", "--iters", "1",
+    argv = ["fit", "--small", "--dim", "2", "--method", "grid", "--disorder", "0.2", "--points", "3", "--iters", "1",
             "--seeds", "4", "--validate-seeds", "4", "--json", "--quiet"]
     assert cal_main(argv) == 0
     d = json.loads(capsys.readouterr().out)
@@ -182,7 +182,7 @@ def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys)
     plain = crest_at([{k: v for k, v in d["mu"].items() if k != "disorder"}], seeds=4, seed=1, scene=SMALL)
     assert float(plain["width_mm"][0]) != float(ev["width_mm"][0])
     # --disorder is not --sigma (CMA-ES's step), and the gradient methods refuse it until their twin has it.
-    assert cal_main(["fit", "--small", "--method", "relaxed", "--disorder", "0.2", "--quiet"]) == 2
+    assert cal_main(["fit", "--small", "--dim", "2", "--method", "relaxed", "--disorder", "0.2", "--quiet"]) == 2
     assert "--disorder" in capsys.readouterr().err
 
 

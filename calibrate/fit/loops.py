@@ -207,6 +207,7 @@ class Search(NamedTuple):
     times: list  # cumulative wall time after each round
     calls: int  # compiled ensemble runs
     members: int  # ensemble members run
+    cum_members: list  # members run by the end of each round
 
 
 def ask_tell_loop(ask: Callable, tell: Callable, rounds, names, *, target, seeds, seed, scene, progress,
@@ -220,11 +221,12 @@ def ask_tell_loop(ask: Callable, tell: Callable, rounds, names, *, target, seeds
     :class:`TraceRow` so far.  A tie keeps the later point.
     """
     t0 = time.perf_counter()
-    best, rows, times, members = None, [], [], 0
+    best, rows, times, members, cum = None, [], [], 0, []
     for r in range(rounds):
         cands, x = ask(r)
         ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, stop_at_edge=True)
         members += ev["members"]
+        cum.append(members)
         ls = np.where(ev["edge_hit"] > 0, np.inf, loss(ev["width_mm"], ev["height_mm"], target))
         i = int(np.argmin(ls))
         if best is None or ls[i] <= best.loss:
@@ -235,4 +237,4 @@ def ask_tell_loop(ask: Callable, tell: Callable, rounds, names, *, target, seeds
         _say(progress, f"{label} {r + 1}/{rounds}: {len(cands)} x {seeds} seeds, best loss {best.loss:.5f} at"
                        f" {_mu_text(best.mu, names)} ({best.width_mm:.1f} x {best.height_mm:.1f} mm),"
                        f" {time.perf_counter() - t0:.1f} s")
-    return Search(best, rows, times, rounds, members)
+    return Search(best, rows, times, rounds, members, cum)

@@ -9,7 +9,16 @@ with W, H the crest width and height in mm.
 Methods (the loops live in :mod:`calibrate.fit.loops`, the figures in
 :mod:`calibrate.plots`):
 
-* ``relaxed`` (default) -- optax Adam on the relaxed model's Jacobian applied
+* ``newton`` (default) -- Gauss-Newton on the exact disordered CA
+  (:func:`newton_fit`): each iteration runs the current mu and
+  finite-difference points around it in one compiled ensemble with common
+  random numbers, so the crest and its Jacobian both come from the exact CA
+  (near the fit the central difference that ``calibrate gradcheck``
+  verified as ``fd_small``; forward steps on half the members while far);
+  the step is the minimum-norm least-squares solution, clipped to a trust
+  region by optax.  It reports the one-cell range of mu
+  (:mod:`calibrate.fit.uncertainty`);
+* ``relaxed`` -- optax Adam on the relaxed model's Jacobian applied
   to the exact CA's residual (:func:`relaxed_fit`, :mod:`calibrate.estimators.relaxed`);
 * ``score`` -- optax Adam on the score-function gradient of
   :mod:`calibrate.estimators.score` (the exact lattice with random friction decisions
@@ -29,24 +38,32 @@ crest, with its standard error, is the reported result.
 from __future__ import annotations
 
 import itertools
+import sys
 import time
 
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from calibrate.judge import crest_at, default_scene
-from calibrate.fit.loops import BOUNDS, adam_loop, ask_tell_loop, from_mu, saved_iterations, to_mu
+from calibrate.fit.loops import BOUNDS, TraceRow, adam_loop, ask_tell_loop, from_mu, saved_iterations, to_mu
 from calibrate.loss import loss
 from calibrate.estimators.relaxed import relaxed_gradient
 from calibrate.fit.result import FitResult
+from calibrate.fit.uncertainty import one_cell_range
 from calibrate.estimators.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.lattice import CELL_MM
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.friction import check_disorder, check_mu
 
-__all__ = ["cma_fit", "grid_fit", "reachability_warning", "relaxed_fit", "score_fit", "validate"]
+__all__ = ["DISORDER", "cma_fit", "grid_fit", "newton_fit", "reachability_warning", "relaxed_fit", "score_fit",
+           "validate"]
 
 MU_NAMES = ("mu_grain", "mu_floor", "mu_wall")
+
+DISORDER = 0.2
+"""The friction disorder sigma the main job fits at, fixed (why: docs/friction-model.md section 12)."""
 
 
 def _check_names(names):
@@ -162,18 +179,44 @@ def validate(mu, target, validate_seeds, seed, scene):
     return exact, float(loss(check["width_mm"][0], check["height_mm"][0], target))
 
 
+def members_to_one_cell(rows, cum_members, target):
+    """Exact members run up to the first iteration whose crest was within one cell of ``target`` on both numbers.
+
+    ``rows`` are :class:`TraceRow` whose crests are exact-CA ensembles (the
+    search's own, few-seed ones); ``cum_members`` the members run up to the
+    end of each.  ``None`` if no iteration got there.
+    """
+    for r, m in zip(rows, cum_members):
+        if (r.edge_hit == 0 and abs(r.width_mm - target.width_mm) <= CELL_MM
+                and abs(r.height_mm - target.height_mm) <= CELL_MM):
+            return int(m)
+    return None
+
+
 def _finish(method, mu, rows, times, *, target, validate_seeds, seed, scene, names, iterations, calls, members,
-            grid=None, checks=None) -> FitResult:
-    """Validate ``mu`` on the exact CA and build the result (one compiled run and ``validate_seeds`` more)."""
+            grid=None, checks=None, cum_members=None, jacobian=None, fit_sem=None, stop=None) -> FitResult:
+    """Validate ``mu`` on the exact CA and build the result (one compiled run and ``validate_seeds`` more).
+
+    ``cum_members``: exact members run by the end of each row, when the
+    rows' crests are exact (for :func:`members_to_one_cell`); ``jacobian``:
+    the exact crest's ``(2, n)`` Jacobian at ``mu``, for the one-cell range; ``fit_sem``: the sem of the
+    search crest ``mu`` was chosen on, for the range's ``se``.
+    """
     t = time.perf_counter()
     exact, final_loss = validate(mu, target, validate_seeds, seed, scene)
+    rng = None
+    if jacobian is not None:
+        rng = one_cell_range(mu, jacobian, (exact["width_mm"]["mean"], exact["height_mm"]["mean"]),
+                             (exact["width_mm"]["sem"], exact["height_mm"]["sem"]), target, names, fit_sem=fit_sem)
     return FitResult(
         method=method, mu={n: float(mu[n]) for n in MU_NAMES + (("disorder",) if "disorder" in mu else ())},
         exact=exact, loss=final_loss,
         loss_history=[r.loss for r in rows], iterations=iterations, simulator_calls=calls + 1,
         members=members + validate_seeds, wall_s=(times[-1] if times else 0.0) + time.perf_counter() - t,
         grid=grid or {"names": list(names), "axes": [], "loss": []}, trajectory=tuple(rows), checks=checks,
-        iteration_wall_s=times)
+        iteration_wall_s=times, iteration_members=None if cum_members is None else [int(m) for m in cum_members],
+        members_to_one_cell=None if cum_members is None else members_to_one_cell(rows, cum_members, target),
+        uncertainty=rng, stop=stop)
 
 
 # ------------------------------------------------------------------ gradient-free: grid and CMA-ES
@@ -216,7 +259,8 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
     s = ask_tell_loop(ask, tell, rounds, names, target=target, seeds=seeds, seed=seed, scene=scene,
                       progress=progress, label="round")
     return _finish("grid", s.best.mu, s.rows, s.times, target=target, validate_seeds=validate_seeds, seed=seed,
-                   scene=scene, names=names, iterations=rounds, calls=s.calls, members=s.members, grid=record)
+                   scene=scene, names=names, iterations=rounds, calls=s.calls, members=s.members, grid=record,
+                   cum_members=s.cum_members)
 
 
 def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=8, popsize=8,
@@ -256,7 +300,8 @@ def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, star
     s = ask_tell_loop(ask, tell, iters, names, target=target, seeds=seeds, seed=seed, scene=scene,
                       progress=progress, label="generation")
     return _finish("cma", s.best.mu, s.rows, s.times, target=target, validate_seeds=validate_seeds, seed=seed,
-                   scene=scene, names=names, iterations=iters, calls=s.calls, members=s.members)
+                   scene=scene, names=names, iterations=iters, calls=s.calls, members=s.members,
+                   cum_members=s.cum_members)
 
 
 # ------------------------------------------------------------------ gradient methods: score and relaxed
@@ -343,4 +388,204 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
     runs = iters - run.first
     return _finish("relaxed", mu, run.rows, run.times, target=target, validate_seeds=validate_seeds, seed=seed,
                    scene=scene, names=names, iterations=iters, calls=runs * (2 if exact_residual else 1),
-                   members=runs * check_seeds * exact_residual, checks=checks)
+                   members=runs * check_seeds * exact_residual, checks=checks,
+                   cum_members=([check_seeds * (k + 1) for k in range(len(run.rows))]
+                                if exact_residual and run.first == 0 else None))  # resumed: earlier members unknown
+
+
+# ------------------------------------------------------------------ the main job: Gauss-Newton on the exact CA
+
+def _fd_candidates(mu, names, h, central=True):
+    """The current point, then the finite-difference points: ``(candidates, pairs)``.
+
+    ``central``: mu -/+ ``h`` along each coefficient (the central difference
+    of ``fd_small``; next to a bound of the box the pair is shifted inside
+    it, keeping its width ``2 h``).  Otherwise one forward step of ``h``
+    (backward at the upper bound), differenced against the current point.
+    ``pairs[j] = (low index, high index, width in mu)`` for coefficient ``j``.
+    """
+    cands, pairs = [mu], []
+    for n in names:
+        lo_b, hi_b = BOUNDS[n]
+        if central:
+            a = min(max(mu[n] - h, lo_b), hi_b - 2 * h)
+            cands += [dict(mu, **{n: a}), dict(mu, **{n: a + 2 * h})]
+            pairs.append((len(cands) - 2, len(cands) - 1, 2 * h))
+        else:
+            d = h if mu[n] + h <= hi_b else -h
+            cands.append(dict(mu, **{n: mu[n] + d}))
+            pairs.append((0, len(cands) - 1, d))
+    return cands, pairs
+
+
+def _jacobian(ev, pairs, level=0.95):
+    """``(2, n)`` d(width, height)/d(mu), mm per unit mu, and its sem: each member's CRN difference, averaged.
+
+    Column ``j`` differences the candidates of ``pairs[j]`` (:func:`_fd_candidates`).
+    An entry not different from 0 at confidence ``level`` (two-sided Student
+    t with members - 1 degrees of freedom: 3.18 sem at 4 members, 2.36 at 8)
+    is set to 0: the crest does not measurably move that way (the height
+    moves by whole cells per member, so one member's jump is noise), and
+    Gauss-Newton takes no step on noise.
+    """
+    from scipy.stats import t as student_t  # deferred: only the fit needs it
+    jac, sem = np.zeros((2, len(pairs))), np.zeros((2, len(pairs)))
+    for j, (i0, i1, d) in enumerate(pairs):
+        for i, q in enumerate(("width", "height")):
+            a = ev[f"{q}_all"]
+            diff = (np.asarray(a[i1], np.float64) - np.asarray(a[i0], np.float64)) / d
+            jac[i, j] = diff.mean()
+            sem[i, j] = diff.std(ddof=1) / np.sqrt(diff.size)
+    n = np.asarray(ev["width_all"]).shape[1]
+    z = float(student_t.ppf(0.5 + level / 2, n - 1))
+    return np.where(np.abs(jac) > z * sem, jac, 0.0), sem
+
+
+def gauss_newton_step(jac, crest, target, rcond=1e-2):
+    """The Gauss-Newton step ``delta`` (unit mu) on the loss's scaled residuals: the minimum-norm least squares.
+
+    The residuals ``r_q = sqrt(w_q) (c_q - t_q) / t_q`` make ``sum r_q^2``
+    the loss of :mod:`calibrate.loss`; with ``Js`` the Jacobian scaled the
+    same way, ``delta = -Js^+ r``, the pseudo-inverse cut at ``rcond`` of
+    the largest singular value.  A coefficient the crest does not move (a
+    zero column) gets no step, and a direction the crest cannot resolve (a
+    singular value under the cut) gets none either; when one number alone
+    moves (the other's row is zero), the step is shared between the
+    coefficients in proportion to their effect on it.
+    """
+    t = np.array([target.width_mm, target.height_mm], np.float64)
+    w = np.sqrt(np.array([target.width_weight, target.height_weight], np.float64)) / t
+    js = w[:, None] * np.asarray(jac, np.float64)
+    r = w * (np.asarray(crest, np.float64) - t)
+    if not np.any(js):
+        return np.zeros(js.shape[1])
+    return -np.linalg.lstsq(js, r, rcond=rcond)[0]
+
+
+def newton_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, start=None, iters=8, seeds=8, h=0.05,
+               max_step=0.4, disorder=DISORDER, validate_seeds=64, seed=0, scene=None, progress=True) -> FitResult:
+    """The main job's fit: Gauss-Newton on the exact disordered CA, stepped by optax.
+
+    Each iteration runs, in one compiled ensemble with common random numbers
+    (the same keys every iteration, so the search sees one smooth sample of
+    the ensemble), the current mu and finite-difference points around it.
+    That gives the exact crest and its Jacobian (mm per unit mu) in two modes:
+
+    * **far** (from the start, while the trust region clips the step):
+      one forward step per coefficient on ``seeds // 2`` members, ``(n + 1)
+      seeds / 2`` member-runs: a rough step is all the trust region lets
+      through there;
+    * **near** (from the first step the trust region does not clip, for
+      good): central differences on ``seeds`` members, ``(2 n + 1) seeds``
+      member-runs.  A one-sided difference misses the height's fall just
+      below the fit, where every member's height has already stepped up a
+      cell, so the fit would match the width alone.
+
+    The Gauss-Newton step (:func:`gauss_newton_step`) is the update; optax
+    clips each coefficient's change to the trust region ``max_step`` (a box,
+    so a clipped step may turn), and the point is kept in :data:`BOUNDS`.
+
+    * An iterate whose loss is worse than the best so far (the first near
+      iterate is compared on the far mode's members) is not stepped from:
+      the next point is halfway back to the best one, and the trust region
+      halves.  In the near mode that happens only after a step predicted to
+      move the crest by a cell or more (the crest is not linear over it); a
+      smaller rejected step stops the search.
+    * In the near mode a step that reverses the last one's direction
+      shrinks the trust region to half the last step: the sample's crest is
+      a fine staircase (each member's height moves by whole cells), and
+      Gauss-Newton can bounce across one of its steps.
+    * The search stops in the near mode when every coefficient's step is
+      below ``h / 5`` (finer than the finite difference resolves), or when
+      no Jacobian entry is significant.
+
+    The best iterate is judged on the exact CA with ``validate_seeds`` fresh
+    seeds; its Jacobian and that crest's sem give the one-cell range of
+    each coefficient (:func:`calibrate.fit.uncertainty.one_cell_range`).
+
+    Args:
+      disorder: the exact CA's quenched friction disorder sigma (fixed, not
+        fitted; :data:`DISORDER` by default; 0 is the paper's rule, whose
+        staircase leaves the Jacobian zero or meaningless).
+      seeds: members per evaluated point in the near mode (3D: 8 gives a
+        diameter sem near 0.2 mm); the far mode uses half.
+      h: the finite-difference step in mu (the forward step far, the half
+        width of the central difference near).
+      max_step: the trust region, in mu, per coefficient and iteration.
+    """
+    names, base = _start(names, start, disorder=disorder)
+    _check_ints({"seeds": 2}, iters=iters, seeds=seeds, validate_seeds=validate_seeds)
+    for n, v, lo, hi in (("h", h, 0.0, 0.2), ("max_step", max_step, 0.0, 1.4)):  # 2 h fits in every box
+        if not (np.isfinite(v) and lo < v <= hi):
+            raise ValueError(f"{n} must be in ({lo:g}, {hi:g}], got {v}")
+    scene = scene or default_scene()
+    opt = optax.chain(optax.inject_hyperparams(optax.clip)(max_delta=float(max_step)), optax.scale(-1.0))
+    x = np.array([base[n] for n in names], np.float64)
+    state = opt.init(jnp.zeros(len(names), jnp.float32))
+    lo, hi = (np.array([BOUNDS[n][i] for n in names]) for i in (0, 1))
+    t0 = time.perf_counter()
+    rows, times, cum, members, best, trust, stop = [], [], [], 0, None, float(max_step), None
+    near, coarse, last = False, max(2, seeds // 2), None
+    for k in range(iters):
+        mu = dict(base, **{n: float(v) for n, v in zip(names, x)})
+        cands, pairs = _fd_candidates(mu, names, h, central=near)
+        n_seeds = seeds if near else coarse
+        ev = crest_at(cands, seeds=n_seeds, seed=seed, scene=scene, stop_at_edge=True)
+        members += ev["members"]
+        cum.append(members)
+        c = (float(ev["width_mm"][0]), float(ev["height_mm"][0]))
+        edge = float(ev["edge_hit"][0])
+        ls = float(loss(*c, target)) if edge == 0 else float("inf")
+        jac, _ = _jacobian(ev, pairs)
+        sem = (float(ev["width_sem"][0]), float(ev["height_sem"][0]))
+        rows.append(TraceRow({n: mu[n] for n in names}, 0.0, c[0], c[1], ls, edge))
+        times.append(time.perf_counter() - t0)
+        if best is None:
+            accepted = True
+        elif near == best[4]:
+            accepted = ls <= best[1]
+        else:  # the first near iterate: compared with the far best on the far mode's members (a subset of its own)
+            sub = [float(np.mean(ev[f"{q}_all"][0][:coarse])) for q in ("width", "height")]
+            accepted = edge == 0 and float(loss(*sub, target)) <= best[1]
+        if accepted:
+            best = (x.copy(), ls, jac, k, near, sem)
+            g = -gauss_newton_step(jac, c, target)  # the preconditioned gradient; optax steps along -g
+            if near and last is not None and np.dot(-g, last) < 0:  # a reversal: bouncing across a step
+                trust = min(trust, 0.5 * float(np.max(np.abs(last))))
+            state[0].hyperparams["max_delta"] = jnp.asarray(trust, jnp.float32)
+            upd, state = opt.update(jnp.asarray(g, jnp.float32), state)
+            upd = np.asarray(upd, np.float64)
+            note = "step " + ", ".join(f"{d:+.4f}" for d in upd)
+        else:
+            trust *= 0.5
+            upd = 0.5 * (best[0] - x)
+            note = f"worse than iteration {best[3] + 1}: halfway back, trust region {trust:.3g}"
+        if progress:
+            print(f"iter {k + 1}/{iters}: loss {ls:.5f} (exact crest {c[0]:.1f} x {c[1]:.1f} mm, {n_seeds} seeds,"
+                  f" {'near: central' if near else 'far: forward'} differences) at"
+                  f" {', '.join(f'{n}={mu[n]:.4f}' for n in names)}; "
+                  + "; ".join(f"d(width, height)/d{n} {jac[0, j]:+.1f}, {jac[1, j]:+.1f} mm"
+                              for j, n in enumerate(names))
+                  + f"; {note}; {times[-1]:.1f} s", file=sys.stderr)
+        x_new = np.clip(x + upd, lo, hi)
+        if near and not accepted and best[4] and np.all(np.abs(best[2] @ (x - best[0])) < CELL_MM):
+            stop = (f"stopped at iteration {k + 1}: a step predicted to move the crest by less than a cell made"
+                    " the sample's loss worse, so its noise outweighs what is left to gain; the best iterate is kept")
+            break
+        if near and accepted and not np.any(jac):
+            stop = (f"stopped at iteration {k + 1}: no entry of the Jacobian differs from 0 at 95 % on {n_seeds}"
+                    " members, so no step can be resolved")
+            break
+        if near and accepted and np.all(np.abs(x_new - x) < h / 5):
+            stop = (f"converged at iteration {k + 1}: the next step is below {h / 5:g} in every coefficient,"
+                    " finer than the finite difference resolves")
+            break
+        if near and accepted:
+            last = x_new - x
+        if accepted and not np.any(np.abs(upd) >= trust * (1 - 1e-6)):
+            near = True  # the trust region no longer binds: measure the Jacobian properly from here on
+        x = x_new
+    mu = dict(base, **{n: float(v) for n, v in zip(names, best[0])})
+    return _finish("newton", mu, rows, times, target=target, validate_seeds=validate_seeds, seed=seed, scene=scene,
+                   names=names, iterations=len(rows), calls=len(rows), members=members, cum_members=cum,
+                   jacobian=best[2], fit_sem=best[5], stop=stop)

@@ -1,6 +1,7 @@
 """What a fit returns: :class:`FitResult`, built once, with its JSON record."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -21,12 +22,18 @@ class FitResult:
     trajectory: tuple = ()  # calibrate.fit.loops.TraceRow per iteration
     checks: list | None = None  # relaxed with the exact residual: the exact crest at each iterate
     iteration_wall_s: list | None = None  # cumulative wall time at the end of each iteration
+    iteration_members: list | None = None  # exact members run by the end of each iteration (exact-crest rows only)
+    members_to_one_cell: int | None = None  # ... up to the first iteration within one cell of the target
+    uncertainty: dict | None = None  # calibrate.fit.uncertainty.one_cell_range at the fit (newton)
+    stop: str | None = None  # why the search stopped before its iteration budget, if it did
 
     def to_json(self) -> dict:
         return {
             "method": self.method, "mu": self.mu, "exact": self.exact, "loss": self.loss,
-            "loss_history": self.loss_history, "iterations": self.iterations,
+            # strict JSON: an iterate at the domain edge (infinite loss) is null
+            "loss_history": [v if math.isfinite(v) else None for v in self.loss_history], "iterations": self.iterations,
             "simulator_calls": self.simulator_calls, "ensemble_members": self.members, "wall_s": self.wall_s,
             "grid": self.grid, "trajectory": [row.flat() for row in self.trajectory], "exact_checks": self.checks,
-            "iteration_wall_s": self.iteration_wall_s,
+            "iteration_wall_s": self.iteration_wall_s, "iteration_members": self.iteration_members,
+            "members_to_one_cell": self.members_to_one_cell, "uncertainty": self.uncertainty, "stop": self.stop,
         }

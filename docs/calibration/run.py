@@ -18,7 +18,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 def fit(name, *argv):
     out = os.path.join(HERE, name)
-    rc = main(["fit", "--out", out, "--json", *argv])
+    rc = main(["fit", "--dim", "2", "--out", out, "--json", *argv])  # the 2D runs of issue 4 (3D: run3d.py)
     if rc:
         sys.exit(rc)
     with open(os.path.join(out, "fit.json")) as fh:
@@ -35,7 +35,8 @@ if __name__ == "__main__":
     summary = {}
     for tag, truth in (("synthetic_070_035", (0.7, 0.35)), ("synthetic_060_025", (0.6, 0.25))):
         w, h = synthetic(*truth)
-        r = fit(tag, "--target-width-mm", str(w), "--target-height-mm", str(h), "--start-mu-grain", "0.9",
+        r = fit(tag, "--method", "relaxed", "--target-width-mm", str(w), "--target-height-mm", str(h),
+                "--start-mu-grain", "0.9",
                 "--start-mu-floor", "0.6")
         summary[tag] = {"truth": truth, "target": [w, h], "mu": r["mu"], "exact": r["exact"], "wall_s": r["wall_s"]}
     for method in ("relaxed", "score", "grid", "cma"):

@@ -1,0 +1,124 @@
+"""Regenerate the 3D calibration of docs/calibration (issue 17's acceptance runs).
+
+    .venv/bin/python docs/calibration/run3d.py [PART ...]   # all parts: about 40 minutes on 2 CPU cores
+
+One after the other in one process, so their wall times compare (the main
+job runs first and pays the compilation):
+
+* ``real3d_newton``: the main job, ``python -m calibrate fit`` on its defaults
+  (the 3D Gauss-Newton fit at sigma 0.2 from the measured mu);
+* ``real3d_grid``, ``real3d_cma``: the gradient-free baselines on the same
+  disordered 3D model and target (``--disorder 0.2``);
+* ``synthetic3d_060_030``: a target made by the exact disordered 3D CA at
+  mu = (0.6, 0.3) on 64 seeds, fitted from the measured mu by the default
+  method.
+
+* ``profile3d``: the exact crest along mu_grain through the main job's fit
+  (mu_floor held), 8 seeds a point: where it leaves the one-cell band,
+  against the one-cell range the fit reported;
+* ``sigma3d``: the crest near a width of 155 mm at sigma 0.1, 0.2 and 0.3,
+  8 seeds a point: does the crest identify sigma?
+* ``real2d_newton``: the fast option, ``python -m calibrate fit --dim 2``
+  (the same fit on the 2D section of the pipe).
+
+PARTS (default all): ``newton``, ``grid``, ``cma``, ``synthetic``, ``profile``, ``sigma``, ``newton2d``.  Writes
+``summary3d.json`` beside them, keeping the entries of parts not rerun.
+"""
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from calibrate.cli import main
+from calibrate.fit import DISORDER
+from calibrate.judge import crest_at, default_scene
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+TRUTH = {"mu_grain": 0.6, "mu_floor": 0.3}
+
+
+def fit(name, *argv):
+    out = os.path.join(HERE, name)
+    t = time.perf_counter()
+    rc = main(["fit", "--out", out, "--json", *argv])
+    if rc:
+        sys.exit(rc)
+    with open(os.path.join(out, "fit.json")) as fh:
+        d = json.load(fh)
+    d["call_wall_s"] = time.perf_counter() - t  # the whole call: scene, compilation, search and validation
+    return d
+
+
+def brief(d):
+    return {k: d.get(k) for k in ("mu", "exact", "loss", "wall_s", "call_wall_s", "simulator_calls",
+                                  "ensemble_members", "members_to_one_cell", "uncertainty", "stop", "iterations")}
+
+
+def synthetic():
+    ev = crest_at([TRUTH], seeds=64, seed=11, scene=default_scene(3), disorder=DISORDER)
+    w, h = float(ev["width_mm"][0]), float(ev["height_mm"][0])
+    d = fit("synthetic3d_060_030", "--target-width-mm", str(w), "--target-height-mm", str(h))
+    rng, err = d["uncertainty"], d["exact"]["error_mm"]
+    return dict(brief(d), truth=TRUTH, target=[w, h],
+                target_sem=[float(ev["width_sem"][0]), float(ev["height_sem"][0])],
+                within_one_cell=bool(abs(err["width"]) <= 3.5 and abs(err["height"]) <= 3.5),
+                range_holds_truth={n: bool(rng[n]["low"] is not None and rng[n]["low"] <= v <= rng[n]["high"])
+                                   for n, v in TRUTH.items()})
+
+
+def profile():
+    with open(os.path.join(HERE, "real3d_newton", "fit.json")) as fh:
+        d = json.load(fh)
+    xs = np.round(np.arange(0.43, 0.5601, 0.01), 3)
+    ev = crest_at([dict(d["mu"], mu_grain=float(x)) for x in xs], seeds=8, seed=21, scene=default_scene(3))
+    w, h = ev["width_mm"], ev["height_mm"]
+    inside = (np.abs(w - 155.0) <= 3.5) & (np.abs(h - 30.0) <= 3.5)
+    return {"mu": d["mu"], "mu_grain": xs.tolist(), "seeds": 8, "width_mm": w.tolist(),
+            "width_sem": ev["width_sem"].tolist(), "height_mm": h.tolist(), "height_sem": ev["height_sem"].tolist(),
+            "within_one_cell": inside.tolist(), "one_cell_range": d["uncertainty"]["mu_grain"], "wall_s": ev["wall_s"]}
+
+
+def sigma():
+    out = {}
+    for sig in (0.1, 0.2, 0.3):
+        gs = (0.44, 0.48, 0.52)
+        ev = crest_at([{"mu_grain": g} for g in gs], seeds=8, seed=3, scene=default_scene(3), disorder=sig)
+        out[str(sig)] = {"mu_grain": list(gs), "width_mm": ev["width_mm"].tolist(),
+                         "width_sem": ev["width_sem"].tolist(), "height_mm": ev["height_mm"].tolist(),
+                         "height_sem": ev["height_sem"].tolist(), "wall_s": ev["wall_s"]}
+    return out
+
+
+PARTS = {
+    "newton": ("real3d_newton", lambda: brief(fit("real3d_newton"))),
+    "grid": ("real3d_grid", lambda: brief(fit("real3d_grid", "--method", "grid", "--disorder", str(DISORDER)))),
+    "cma": ("real3d_cma", lambda: brief(fit("real3d_cma", "--method", "cma", "--disorder", str(DISORDER)))),
+    "synthetic": ("synthetic3d_060_030", synthetic),
+    "profile": ("profile3d", profile),
+    "sigma": ("sigma3d", sigma),
+    "newton2d": ("real2d_newton", lambda: brief(fit("real2d_newton", "--dim", "2"))),
+}
+
+if __name__ == "__main__":
+    parts = sys.argv[1:] or list(PARTS)
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        sys.exit(f"unknown part(s) {unknown}; choose from {list(PARTS)}")
+    path = os.path.join(HERE, "summary3d.json")
+    summary = {}
+    if os.path.exists(path):
+        with open(path) as fh:
+            summary = json.load(fh)
+    for part, (key, _) in PARTS.items():  # fits made earlier and not rerun now: read their record
+        saved = os.path.join(HERE, key, "fit.json")
+        if part not in parts and part in ("newton", "grid", "cma", "newton2d") and key not in summary \
+                and os.path.exists(saved):
+            with open(saved) as fh:
+                summary[key] = brief(json.load(fh))
+    for part in parts:
+        key, run = PARTS[part]
+        summary[key] = run()
+        with open(path, "w") as fh:  # after every part: a killed run keeps what it finished
+            json.dump(summary, fh, indent=2)
