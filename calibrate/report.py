@@ -109,15 +109,25 @@ def score_error(scene, mu, seeds_list, batches, fd_seeds, target, tau=0.05, step
     return {"fd": fd, "fd_seeds": fd_seeds, "tau": tau, "rows": rows}
 
 
+def _rows(d):
+    """A fit's JSON record's trajectory as :class:`TraceRow` (the crest its search saw at each iterate)."""
+    return [TraceRow.from_flat(row, d["grid"]["names"], l, 0.0) for row, l in zip(d["trajectory"], d["loss_history"])]
+
+
+def _error_mm(widths, heights, target):
+    """Distance of each crest from the target, mm."""
+    return np.hypot(np.asarray(widths) - target.width_mm, np.asarray(heights) - target.height_mm)
+
+
 def _curve(name, d, target, scene, small):
     """Exact crest error against cumulative wall time from a fit's JSON record."""
-    rows = [TraceRow.from_flat(row, d["grid"]["names"], l, 0.0) for row, l in zip(d["trajectory"], d["loss_history"])]
+    rows = _rows(d)
     if name == "score":  # its trajectory holds the stochastic crest: measure the exact one at each iterate
         ev = crest_at([dict(MEASURED_MU, **r.mu) for r in rows], seeds=8 if small else 32, seed=2, scene=scene)
         w, h = ev["width_mm"], ev["height_mm"]
     else:
         w, h = [r.width_mm for r in rows], [r.height_mm for r in rows]
-    err = np.hypot(np.asarray(w) - target.width_mm, np.asarray(h) - target.height_mm)
+    err = _error_mm(w, h, target)
     return {"wall_s": list(map(float, d["iteration_wall_s"])), "error_mm": err.tolist(),
             "final_error_mm": float(np.hypot(*d["exact"]["error_mm"].values())), "total_wall_s": d["wall_s"],
             "mu": d["mu"], "exact": d["exact"], "simulator_calls": d["simulator_calls"]}
@@ -185,11 +195,9 @@ def calibration3d(fits_dir, target):
             continue
         with open(path) as fh:
             d = json.load(fh)
-        n = len(d["grid"]["names"])
-        w = np.array([r[n + 1] for r in d["trajectory"]])
-        h = np.array([r[n + 2] for r in d["trajectory"]])
+        rows = _rows(d)
         out[name] = {"wall_s": list(map(float, d["iteration_wall_s"])), "members": d.get("iteration_members"),
-                     "error_mm": np.hypot(w - target.width_mm, h - target.height_mm).tolist(),
+                     "error_mm": _error_mm([r.width_mm for r in rows], [r.height_mm for r in rows], target).tolist(),
                      "final_error_mm": float(np.hypot(*d["exact"]["error_mm"].values())),
                      "total_wall_s": d["wall_s"], "ensemble_members": d["ensemble_members"],
                      "members_to_one_cell": d.get("members_to_one_cell"), "mu": d["mu"], "exact": d["exact"],
