@@ -49,7 +49,7 @@ from jaxca.twin.friction import relaxed_friction_run
 from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
-            seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16), friction3d_steps=8, repeat=3,
+            seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16, 64), friction3d_steps=8, repeat=3,
             relaxed_steps=150, settle_seeds=1024, main_job=True)
 QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), seeds_3d=(1, 8), steps_3d=3,
              friction3d_seeds=(2,), friction3d_steps=2, repeat=1, relaxed_steps=20, settle_seeds=64, main_job=False)
@@ -151,6 +151,24 @@ def rule_cases(cfg, say=print):
             cases.append(_case(f"{rule.name}/dense/{n}", rule.name, "dense", n, steps, wall, base, sc))
             say(_line(cases[-1]))
     return cases
+
+
+def best_ratios(cases):
+    """Per rule, jaxca's best cells/s over its seed counts and backends against NumPy's best over the same.
+
+    ``{rule: {jaxca_cells_per_s, jaxca_seeds, jaxca_backend, numpy_cells_per_s, numpy_seeds, ratio}}``:
+    best against best, so neither side is judged at an ensemble size that only suits the other.
+    """
+    out = {}
+    for rule in dict.fromkeys(c["rule"] for c in cases):
+        mine = [c for c in cases if c["rule"] == rule]
+        j = max(mine, key=lambda c: c["cells_per_s"])
+        b = max((c for c in mine if c["baseline_cells_per_s"]), key=lambda c: c["baseline_cells_per_s"], default=None)
+        out[rule] = {"jaxca_cells_per_s": j["cells_per_s"], "jaxca_seeds": j["seeds"], "jaxca_backend": j["backend"],
+                     "numpy_cells_per_s": b["baseline_cells_per_s"] if b else None,
+                     "numpy_seeds": b["seeds"] if b else None,
+                     "ratio": j["cells_per_s"] / b["baseline_cells_per_s"] if b else None}
+    return out
 
 
 def _check_ran(out, ran, steps):
@@ -323,6 +341,7 @@ def run_bench(quick=False, progress=True):
     t0 = time.perf_counter()
     say("rules against batched NumPy (cylinder 14 x 105):")
     rep = {"machine": machine(), "quick": quick, "config": dict(cfg), "cases": rule_cases(cfg, say)}
+    rep["best"] = best_ratios(rep["cases"])
     say("relaxed model:")
     rep["relaxed"] = relaxed_case(cfg, say)
     say("compute only what is needed:")
@@ -348,6 +367,13 @@ def markdown(rep) -> str:
         lattice = " x ".join(str(v) for v in c.get("shape", []))
         lines.append(f"| {c['rule']} | {c['backend']} | {lattice} | {c['seeds']} | {c['steps']} | "
                      f"{c['cells_per_s']:.3g} | {c['baseline_cells_per_s']:.3g} | {c['ratio']:.1f}x |")
+    lines += ["", "Best against best (each side's fastest ensemble size above):", "",
+              "| rule | jaxca best cells/s | at seeds | NumPy best cells/s | at seeds | ratio |", "|---|---|---|---|---|---|"]
+    for rule, b in rep.get("best", {}).items():
+        if b["ratio"] is None:
+            continue
+        lines.append(f"| {rule} | {b['jaxca_cells_per_s']:.3g} ({b['jaxca_backend']}) | {b['jaxca_seeds']} | "
+                     f"{b['numpy_cells_per_s']:.3g} | {b['numpy_seeds']} | {b['ratio']:.1f}x |")
     r = rep["relaxed"]
     lines += ["", f"Relaxed model, T = {r['steps']} steps: forward {r['forward_s'] * 1e3:.1f} ms "
                   f"({r['forward_s_per_step'] * 1e3:.3f} ms per step), value and gradient "

@@ -351,11 +351,11 @@ def force_layers(grain, below_blocked, mu, below_open, solid=None, mu_wall=None,
     wall = solid is not None and mu_wall is not None
     w_n = jnp.asarray(w_n, dtype)
     xs = (grain, below_blocked, mu, below_open, solid if wall else None)
-    xs = jax.tree.map(lambda a: a[::-1], xs)  # top layer first
     body = functools.partial(_layer, mu_wall=mu_wall, w_n=w_n, w_h=w_h, k=k, lindley_fn=lindley_fn, fused=fused)
     init = (jnp.zeros(layer, dtype), jnp.zeros((len(layer),) + layer, dtype))
-    _, outs = jax.lax.scan(body, init, xs)
-    n, d, c, carry, m, rho, to_solid, edge, held = jax.tree.map(lambda a: a[::-1], outs)
+    # Top layer first, by a reverse scan: the layers are read and written in place, never copied reversed.
+    _, outs = jax.lax.scan(body, init, xs, reverse=True)
+    n, d, c, carry, m, rho, to_solid, edge, held = outs
     lead = lambda a: jnp.moveaxis(a, 1, 0)  # (nz, A, ...) -> (A, nz, ...)
     return Layers(n, lead(d), c, lead(carry), m, rho, to_solid, edge, held)
 

@@ -20,6 +20,11 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
         for k in ("cells_per_s", "baseline_cells_per_s", "ratio"):
             assert math.isfinite(c[k]) and c[k] > 0, (c["name"], k)
         assert math.isclose(c["ratio"], c["cells_per_s"] / c["baseline_cells_per_s"])
+    for rule in ("moore", "friction", "moore3d", "friction3d"):  # best against best, from the rows themselves
+        b, rows = rep["best"][rule], [c for c in rep["cases"] if c["rule"] == rule]
+        assert b["jaxca_cells_per_s"] == max(c["cells_per_s"] for c in rows)
+        assert b["numpy_cells_per_s"] == max(c["baseline_cells_per_s"] for c in rows)
+        assert math.isclose(b["ratio"], b["jaxca_cells_per_s"] / b["numpy_cells_per_s"])
     r = rep["relaxed"]
     assert r["forward_s"] > 0 and r["gradient_s"] > 0
     for s in rep["needs"]["settling"]:
@@ -31,7 +36,7 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
         assert json.load(fh)["cases"] == rep["cases"]
     md = open(os.path.join(tmp_path, "bench.md")).read()
     assert "| moore | packed | 14 x 105 | 64 |" in md and "| moore3d | dense | 14 x 49 x 49 | 8 |" in md
-    assert "| friction3d | dense | 14 x 49 x 49 | 2 | 2 |" in md
+    assert "| friction3d | dense | 14 x 49 x 49 | 2 | 2 |" in md and "Best against best" in md
 
 
 def test_bench_help_lists_flags(capsys):

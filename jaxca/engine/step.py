@@ -125,22 +125,19 @@ def accept(choice, moves, ranks, prio):
     """
     # incoming[m][c]: the grain at c - moves[m] proposes to move into c.
     incoming = [neighbour(choice == m + 1, tuple(-o for o in d), False) for m, d in enumerate(moves)]
-    best_rank = functools.reduce(
-        jnp.minimum, [jnp.where(inc, r, len(moves)) for inc, r in zip(incoming, ranks)]
-    )
-    eligible = [inc & (best_rank == r) for inc, r in zip(incoming, ranks)]
-    best_prio = functools.reduce(
-        jnp.maximum,
-        [jnp.where(e, prio[m], jnp.uint32(0)) for m, e in enumerate(eligible) if prio[m] is not None],
-        jnp.uint32(0),
-    )
-    taken = jnp.zeros_like(choice, dtype=bool)
-    accepted = []
-    for m, (d, e) in enumerate(zip(moves, eligible)):
-        win = e & ~taken if prio[m] is None else e & (prio[m] == best_prio) & ~taken
-        taken = taken | win
-        accepted.append(neighbour(win, d, False))
-    return accepted
+    # One uint32 key per target cell and move, so that one max picks the winner: the lowest rank first,
+    # then the largest priority (moves alone in their rank class have none), then the lowest move index.
+    # This is the rule above in a single reduction, the winner of each cell the same bit for bit.
+    idx_bits = max(len(moves), 1).bit_length()
+    top = max(ranks) + 1
+    keys = []
+    for m, (inc, r) in enumerate(zip(incoming, ranks)):
+        key = (top - r) << (PRIO_BITS + idx_bits) | (len(moves) - 1 - m)
+        key = jnp.uint32(key) if prio[m] is None else jnp.uint32(key) | (prio[m] << idx_bits)
+        keys.append(jnp.where(inc, key, jnp.uint32(0)))
+    best = jnp.max(jnp.stack(keys), axis=0)  # a reduction: materialised once, not re-fused into every move
+    winner = jnp.where(best > 0, len(moves) - 1 - (best & ((1 << idx_bits) - 1)).astype(jnp.int32), -1)
+    return [neighbour(winner == m, d, False) for m, d in enumerate(moves)]
 
 
 def commit(occ, movers, moves):

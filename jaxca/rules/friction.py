@@ -145,15 +145,17 @@ many grain weights (times 1 + the head's load): float32 rounding of a
 balanced chain never starts a slide."""
 
 
-def _chains(excess, pushed, vacant_next):
+def _chains(excess, pushed, vacant_next, at_end=()):
     """Prefix sums of the pushed chains along the last axis (see :func:`_sliding_bodies`).
 
-    Returns ``(end, q, p_end, head_ok)`` per cell: the index of the last cell
-    of its run (the cell itself outside runs); ``q = min(0, min_{s <= k < x}
-    P(k))``; ``P`` at the run's end; and whether the run ends next to a
-    vacant cell.  Two sequential walks along the row: forwards for ``P``
+    Returns ``(end, q, p_end, head_ok, *ends)`` per cell: the index of the
+    last cell of its run (the cell itself outside runs); ``q = min(0,
+    min_{s <= k < x} P(k))``; ``P`` at the run's end; whether the run ends
+    next to a vacant cell; and each array of ``at_end`` read at the run's
+    end.  Two sequential walks along the row: forwards for ``P``
     (accumulated from each run's start) and its running minimum, backwards
-    for the run's end.
+    for the run's end, which hands every value at the end back along the
+    run (a select per cell, no gather).
     """
     nx = excess.shape[-1]
     a = jnp.where(pushed, excess, 0.0)
@@ -172,16 +174,16 @@ def _chains(excess, pushed, vacant_next):
     idx = jnp.broadcast_to(jnp.arange(nx, dtype=jnp.int32), pushed.shape)
 
     def backward(c, x):
-        nxt, nxt_end = c
-        pu, i = x
-        e = jnp.where(pu & nxt, nxt_end, i)
-        return (pu, e), e
+        nxt, *vals = c
+        pu, *own = x
+        inside = pu & nxt
+        out = tuple(jnp.where(inside, v, o) for v, o in zip(vals, own))
+        return (pu, *out), out
 
-    end = scan_x(backward, (jnp.zeros_like(pushed[..., 0]), jnp.zeros(pushed.shape[:-1], jnp.int32)),
-                 (pushed, idx), reverse=True)
-    p_end = jnp.take_along_axis(p, end, axis=-1)
-    head_ok = jnp.take_along_axis(pushed & vacant_next, end, axis=-1)
-    return end, q, p_end, head_ok
+    own = (idx, p, pushed & vacant_next) + tuple(at_end)
+    init = (jnp.zeros_like(pushed[..., 0]),) + tuple(jnp.zeros_like(o[..., 0]) for o in own)
+    end, p_end, head_ok, *ends = scan_x(backward, init, (pushed, *own), reverse=True)
+    return (end, q, p_end, head_ok, *ends)
 
 
 def _sliding_bodies(excess, pushed, vacant_next, load):
@@ -203,8 +205,8 @@ def _sliding_bodies(excess, pushed, vacant_next, load):
     Returns ``(end, member)``: the index of each cell's run end, and whether
     the cell belongs to a sliding body.
     """
-    end, q, p_end, head_ok = _chains(excess, pushed, vacant_next)
-    tol = CARRY_TOL * (1.0 + jnp.take_along_axis(load, end, axis=-1))
+    end, q, p_end, head_ok, load_end = _chains(excess, pushed, vacant_next, (load,))
+    tol = CARRY_TOL * (1.0 + load_end)
     return end, pushed & head_ok & (q < p_end - tol)
 
 
@@ -228,8 +230,8 @@ def _random_bodies(excess, pushed, vacant_next, load, uniform, tau, invert=None,
     every head and 0 elsewhere.
     """
     nx = excess.shape[-1]
-    end, q, p_end, head_ok = _chains(excess, pushed, vacant_next)
-    tol = CARRY_TOL * (1.0 + jnp.take_along_axis(load, end, axis=-1))
+    end, q, p_end, head_ok, load_end = _chains(excess, pushed, vacant_next, (load,))
+    tol = CARRY_TOL * (1.0 + load_end)
     q_end = jnp.take_along_axis(q, end, axis=-1)
     e = p_end - q_end - tol
     z = e / tau
@@ -543,14 +545,21 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
 
 
 def _no_squeezed(in_train, end, squeezed):
-    """Per cell: does the train it belongs to contain no squeezed grain?"""
-    nx = in_train.shape[-1]
-    # Squeezed grains of a train, summed at its head (the train's cells are
-    # contiguous and end at ``end``): scatter-add then read back.
-    counts = jnp.zeros(in_train.shape, jnp.int32)
-    rows = jnp.arange(in_train.shape[0])[:, None]
-    counts = counts.at[rows, jnp.where(in_train, end, nx - 1)].add((squeezed & in_train).astype(jnp.int32))
-    return jnp.take_along_axis(counts, end, axis=-1) == 0
+    """Per train cell: does the train it belongs to contain no squeezed grain?  (Outside trains: unspecified.)
+
+    A train is a maximal run of ``in_train`` along the line: it is a chain's
+    end part, and the cell past its head (``end``) is vacant, so no two
+    trains touch.  One forward walk ORs ``squeezed`` over each run so far;
+    its value at the head covers the whole train.  (Every caller ANDs the
+    result with ``in_train``.)
+    """
+    def walk(acc, x):
+        t, s = x
+        acc = t & (acc | s)
+        return acc, acc
+
+    seen = scan_x(walk, jnp.zeros_like(in_train[..., 0]), (in_train, squeezed))
+    return ~jnp.take_along_axis(seen, end, axis=-1)
 
 
 FRICTION = FrictionRule.build("friction", MOORE)
