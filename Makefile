@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 run: $(VENV)/.installed
-	$(PY) -m calibrate fit --out out/fit
+	$(PY) -m calibrate fit --out out/fit --force
 
 test: $(VENV)/.installed
 	$(PYTEST) -m "not slow"

@@ -9,21 +9,23 @@ import sys
 import numpy as np
 
 from calibrate import landscape
-from calibrate.judge import crest_at, default_scene, small_scene
+from calibrate.judge import crest_at, default_scene, rule_for, small_scene
 from calibrate.fit import DISORDER, cma_fit, grid_fit, newton_fit, reachability_warning, relaxed_fit, score_fit
 from calibrate.fit.uncertainty import range_text
 from calibrate.estimators.gradcheck import estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
-from jaxca.cli import OneLineParser, run_main
+from jaxca.cli import OneLineParser, _seed, run_main
+from jaxca.engine.memory import check_fits
+from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules.friction import check_disorder
 
 
 def _common_flags(sp, out_help):
     """--seed, --json, --out and --quiet, shared by the subcommands."""
-    sp.add_argument("--seed", type=int, default=0, help="base seed")
+    sp.add_argument("--seed", type=_seed, default=0, help="base seed, in [0, 2**32)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.add_argument("--out", default=None, help=out_help)
     sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -56,8 +58,9 @@ def build_parser():
     f.add_argument("--start-mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="starting mu_floor (Table 4)")
     f.add_argument("--points", type=int, default=None, help="grid: points per coefficient per round (default 7;"
                    " 5 with --dim 3)")
-    f.add_argument("--popsize", type=int, default=8, help="cma: candidates per generation")
-    f.add_argument("--sigma", type=float, default=1.0, help="cma: initial step size in sigmoid-bounded units")
+    f.add_argument("--popsize", type=int, default=None, help="cma: candidates per generation (default 8)")
+    f.add_argument("--sigma", type=float, default=None, help="cma: initial step size in sigmoid-bounded units"
+                   " (default 1)")
     f.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
                    help="newton, grid, cma: fit the exact CA with quenched friction disorder of width SIGMA (each"
                         " site's mu times exp(SIGMA xi - SIGMA^2/2)), fixed during the fit; not the CMA-ES step"
@@ -70,15 +73,18 @@ def build_parser():
     f.add_argument("--iters", type=int, default=None, help="Gauss-Newton steps (newton, default 8), Adam steps"
                    " (relaxed, default 20; score, default 10),"
                    " refinement rounds (grid, default 3) or generations (cma, default 8)")
-    f.add_argument("--lr", type=float, default=0.1, help="relaxed, score: Adam learning rate (sigmoid-bounded units)")
+    f.add_argument("--lr", type=float, default=None, help="relaxed, score: Adam learning rate (sigmoid-bounded"
+                   " units; default 0.1)")
     f.add_argument("--tau-start", type=float, default=None, help="relaxed, score: initial temperature in grain"
                    " weights (default 0.5 relaxed, 0.05 score)")
     f.add_argument("--tau-end", type=float, default=None, help="relaxed, score: final temperature, geometric"
                    " annealing (default 0.5 relaxed, 0.01 score)")
-    f.add_argument("--residual", choices=("exact", "relaxed"), default="exact",
+    f.add_argument("--residual", choices=("exact", "relaxed"), default=None,
                    help="relaxed: take the loss residual from the exact CA (default) or from the relaxed crest")
-    f.add_argument("--steps", type=int, default=150, help="relaxed, score: fixed horizon of every run")
+    f.add_argument("--steps", type=int, default=None, help="relaxed, score: fixed horizon of every run (default 150)")
     f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
+    f.add_argument("--force", action="store_true", help="replace the fit already in --out DIR (its fit.json,"
+                   " fit.png and checkpoint are removed first); without it such a folder is refused")
     f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (newton's"
                    " points, exact checks of relaxed, members of score, grid points, cma candidates); 2D: 16"
                    " (newton) or 32; 3D: 8 (newton, score) or 2 (grid, cma)")
@@ -111,7 +117,8 @@ def build_parser():
     _common_flags(ls, "folder for landscape.json and landscape.png")
     rp = sub.add_parser("report", help="error against run time for every method, and the stability suite",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    rp.add_argument("--out", default="docs/report", help="folder for error_vs_runtime.png, report.json, report.md")
+    rp.add_argument("--out", default="out/report", help="folder for error_vs_runtime.png, report.json, report.md"
+                    " (the committed report is docs/report: give --out docs/report to regenerate it)")
     rp.add_argument("--quick", action="store_true", help="small scene and tiny sizes (under 2 minutes)")
     rp.add_argument("--fits", default=None, help="read the 2D calibration fits from DIR/real_<method>/fit.json"
                     " (docs/calibration/run.py writes them) instead of running them, and the 3D ones from"
@@ -134,6 +141,10 @@ def run_report(args) -> dict:
         raise ValueError(f"--gradcheck {args.gradcheck}: no such folder")
     if args.reuse and args.quick:
         raise ValueError("--reuse keeps an earlier report's measurements; --quick would measure again (give one)")
+    if args.reuse and not os.path.isfile(args.reuse):
+        raise ValueError(f"--reuse {args.reuse}: no such file")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out {args.out}: exists and is not a folder")
     return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits,
                         gradcheck_dir=args.gradcheck, reuse=args.reuse)
 
@@ -146,12 +157,22 @@ def run_landscape(args) -> dict:
     if args.points < 2 or args.seeds < 1:
         raise ValueError(f"need --points >= 2 and --seeds >= 1, got {args.points}, {args.seeds}")
     targets = [("experiment", Target(args.target_width_mm, args.target_height_mm), None)]
+    truth = None
     if args.truth:
         try:
             mg, mf = (float(v) for v in args.truth.split(","))
-        except ValueError as e:
-            raise ValueError(f"--truth must be 'mu_grain,mu_floor', got {args.truth!r}") from e
+        except ValueError:
+            raise ValueError(f"--truth must be 'mu_grain,mu_floor', got {args.truth!r}") from None
+        for name, v in (("mu_grain", mg), ("mu_floor", mf)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"--truth {name} must be finite and >= 0, got {v:g}")
         truth = {"mu_grain": mg, "mu_floor": mf}
+    scene = default_scene()
+    check_fits(scene.shape, rule_for(scene), args.points ** 2 * args.seeds,
+               what=f"the landscape ({args.points} x {args.points} points x {args.seeds} seeds)")
+    if args.out:
+        prepare_dir(args.out)
+    if truth is not None:
         ev = crest_at([truth], seeds=256, seed=args.seed + 11)
         targets.append((f"synthetic, exact CA at mu* = ({mg}, {mf})",
                         Target(float(ev["width_mm"][0]), float(ev["height_mm"][0])), truth))
@@ -165,9 +186,7 @@ def run_landscape(args) -> dict:
                                "loss": g["loss"], "best_grid_mu": best, "best_grid_loss": float(np.min(g["loss"])),
                                "plateau_fraction": landscape.plateau_fraction(g)})
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "landscape.json"), "w") as fh:
-            json.dump(out, fh, indent=2)
+        write_json(os.path.join(args.out, "landscape.json"), out)
         grids = [landscape.with_loss(grid, Target(t["width_mm"], t["height_mm"])) for t in out["targets"]]
         titles = [f"{t['name']}: {t['width_mm']:.1f} x {t['height_mm']:.1f} mm" for t in out["targets"]]
         landscape.plot(grids, titles, os.path.join(args.out, "landscape.png"),
@@ -207,18 +226,14 @@ def run_gradcheck(args) -> dict:
         if not isinstance(reuse, dict) or not all(k in reuse for k in ("rows", "summary", "wall_s")):
             raise ValueError(f"--reuse {args.reuse}: not a gradient check result (no rows, summary and wall_s)")
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        if not os.access(args.out, os.W_OK):
-            raise ValueError(f"--out {args.out}: not writable")
+        prepare_dir(args.out)
     out = gradient_check(args.dim, sigma=args.disorder, h=args.h, batch=args.batch, max_seeds=args.max_seeds,
                          seed=args.seed, only=only, reuse=reuse, progress=not args.quiet)
     out["table"] = table(out)
     if args.out:
         stem = os.path.join(args.out, f"gradcheck_{args.dim}d")
-        with open(stem + ".json", "w") as fh:
-            json.dump(out, fh, indent=2)
-        with open(stem + ".md", "w") as fh:
-            fh.write(out["table"] + "\n")
+        write_json(stem + ".json", out)
+        write_atomic(stem + ".md", out["table"] + "\n")
         plot_check(out, stem + ".png")
     return out
 
@@ -238,12 +253,22 @@ an iteration at 8); a 3D newton point's diameter has a sem near 0.2 mm at 8 memb
 (member std 3 to 6 mm)."""
 
 METHOD_FLAGS = {"fd_step": ("newton",), "max_step": ("newton",), "tau_start": ("relaxed", "score"),
-                "tau_end": ("relaxed", "score")}
-"""Flags that only one method reads: refused with the others (a flag that does nothing is an error)."""
+                "tau_end": ("relaxed", "score"), "lr": ("relaxed", "score"), "steps": ("relaxed", "score"),
+                "residual": ("relaxed",), "points": ("grid",), "popsize": ("cma",), "sigma": ("cma",)}
+"""Flags that only some methods read: refused with the others (a flag that does nothing is an error)."""
+
+METHOD_DEFAULTS = {"lr": 0.1, "steps": 150, "residual": "exact", "popsize": 8, "sigma": 1.0}
+"""What the flags of :data:`METHOD_FLAGS` default to (``points`` is in :data:`DIM_DEFAULTS`)."""
+
+FIT_FILES = ("fit.json", "fit.png", "checkpoint.npz")
+"""What a fit writes into its --out folder."""
 
 
 def fill_dim_defaults(args):
     """Set the options left ``None`` on the command line from :data:`DIM_DEFAULTS` (in place; returns ``args``)."""
+    for name, value in METHOD_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     for name, value in DIM_DEFAULTS[args.dim].items():
         if isinstance(value, dict):
             value = value.get(args.method, value[None])
@@ -252,7 +277,60 @@ def fill_dim_defaults(args):
     return args
 
 
+SET_ASIDE = ".replaced-"
+"""Prefix under which ``--force`` keeps the old fit's files until the new fit has written its own."""
+
+
+def _check_out_folder(args):
+    """A fit's --out folder: created and writable; refused if it holds another fit, unless --resume or --force.
+
+    With ``--force`` the old fit's files are set aside (renamed) and returned:
+    :func:`_settle_old` removes them once the new fit has written, or puts
+    them back if it failed before writing anything, so a refused or failed
+    run never costs the old result and never leaves two fits mixed.
+    """
+    prepare_dir(args.out)
+    held = [f for f in FIT_FILES if os.path.exists(os.path.join(args.out, f))]
+    if held and not (args.resume or args.force):
+        raise ValueError(f"--out {args.out} already holds a fit ({', '.join(held)}): give --resume to continue it,"
+                         " --force to replace it, or another folder")
+    if not args.force:
+        return []
+    for f in held:
+        os.replace(os.path.join(args.out, f), os.path.join(args.out, SET_ASIDE + f))
+    return held
+
+
+def _settle_old(out, aside, done):
+    """After a ``--force`` fit: drop the set-aside files if it wrote (``done`` or a new checkpoint), else restore."""
+    wrote = done or any(os.path.exists(os.path.join(out, f)) for f in FIT_FILES)
+    for f in aside:
+        old = os.path.join(out, SET_ASIDE + f)
+        if wrote:
+            os.remove(old)
+        else:
+            os.replace(old, os.path.join(out, f))
+
+
+def fit_interrupted(args):
+    """What Ctrl-C leaves of a fit (the last line :func:`jaxca.cli.run_main` prints)."""
+    ck = os.path.join(args.out, "checkpoint.npz") if getattr(args, "out", None) else None
+    if ck and args.method in ("relaxed", "score") and os.path.exists(ck):
+        return f"the checkpoint of the last finished iteration is {ck}; run the same command with --resume to go on"
+    return None
+
+
 def run_fit(args) -> dict:
+    for name, methods in METHOD_FLAGS.items():  # before the defaults fill them in
+        if getattr(args, name) is not None and args.method not in methods:
+            raise ValueError(f"--{name.replace('_', '-')} is a {' or '.join(methods)} option; the {args.method} fit"
+                             " does not read it")
+    if args.resume and args.method not in ("relaxed", "score"):
+        raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
+    if args.force and args.resume:
+        raise ValueError("--force replaces the fit in --out and --resume continues it: give one")
+    if args.force and not args.out:
+        raise ValueError("--force replaces the fit in --out DIR; without --out nothing is written")
     fill_dim_defaults(args)
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
@@ -269,10 +347,6 @@ def run_fit(args) -> dict:
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
-    for name, methods in METHOD_FLAGS.items():
-        if getattr(args, name) is not None and args.method not in methods:
-            raise ValueError(f"--{name.replace('_', '-')} is a {' or '.join(methods)} option; the {args.method} fit"
-                             " does not read it")
     for name, hi in (("fd_step", 0.2), ("max_step", 1.4)):  # 2 h fits in every coefficient's box
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and 0 < v <= hi):
@@ -285,15 +359,27 @@ def run_fit(args) -> dict:
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
     warning = reachability_warning(target, scene)
-    if args.out:
-        os.makedirs(args.out, exist_ok=True)
+    n_pts = {"newton": 2 * len(names) + 1, "grid": (args.points or 2) ** len(names), "cma": args.popsize}
+    biggest = max(args.seeds * n_pts.get(args.method, 1), args.validate_seeds)
+    check_fits(scene.shape, rule_for(scene, True), biggest, what=f"the fit's largest ensemble ({biggest:,} members)")
+    aside = _check_out_folder(args) if args.out else []
+    done = False
+    try:
+        out = _run_method(args, target, names, start, scene, warning)
+        done = True
+        return out
+    finally:
+        if aside:
+            _settle_old(args.out, aside, done)
+
+
+def _run_method(args, target, names, start, scene, warning) -> dict:
+    """The fit itself, once every flag is checked (:func:`run_fit`); writes fit.json and fit.png into --out."""
     if warning and not args.quiet:
         print(f"warning: {warning}", file=sys.stderr)
     ck = os.path.join(args.out, "checkpoint.npz") if args.out else None
     common = dict(start=start, validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet,
                   scene=scene)
-    if args.resume and args.method not in ("relaxed", "score"):
-        raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
     if args.method == "newton":
         res = newton_fit(target, names, iters=args.iters or 8, seeds=args.seeds, h=args.fd_step or 0.05,
                          max_step=args.max_step or 0.4, disorder=DISORDER if args.disorder is None else args.disorder,
@@ -319,8 +405,7 @@ def run_fit(args) -> dict:
     out["scene"] = {"name": scene.name, "shape": list(scene.shape), "grains": int(scene.n_grains)}
     out["warning"] = warning
     if args.out:
-        with open(os.path.join(args.out, "fit.json"), "w") as fh:
-            json.dump(out, fh, indent=2)
+        write_json(os.path.join(args.out, "fit.json"), out)
         plot_fit(res, target, os.path.join(args.out, "fit.png"))
     return out
 
@@ -371,4 +456,4 @@ def main(argv=None) -> int:
         return run_main(parser, argv, run_report, _report_text)
     if args.command == "landscape":
         return run_main(parser, argv, run_landscape, _landscape_text)
-    return run_main(parser, argv, run_fit, _text)
+    return run_main(parser, argv, run_fit, _text, fit_interrupted)

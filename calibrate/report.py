@@ -35,6 +35,7 @@ import numpy as np
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import cma_fit, grid_fit, relaxed_fit, score_fit
 from calibrate.fit.loops import TraceRow
+from jaxca.outputs import prepare_dir, write_atomic, write_json
 from calibrate.loss import loss
 from calibrate.estimators.relaxed import relaxed_gradient
 from calibrate.estimators.score import score_gradient
@@ -428,6 +429,7 @@ def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=Tru
     """
     gradients = load_gradchecks(gradcheck_dir) if gradcheck_dir else None  # checked before any work
     old = load_reuse(reuse) if reuse else None
+    prepare_dir(out_dir)  # and the output folder too: made and proved writable before the minutes of measuring
     if old is not None:
         rep = dict(old, target=[target.width_mm, target.height_mm], reused_from=str(reuse))
         scene = SMALL if old["quick"] else default_scene()
@@ -467,10 +469,7 @@ def build_report(out_dir, quick=False, target: Target = EXPERIMENT, progress=Tru
 
 
 def _write(rep, out_dir):
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "report.json"), "w") as fh:
-        json.dump(rep, fh, indent=2)
-    with open(os.path.join(out_dir, "report.md"), "w") as fh:
-        fh.write(summary_md(rep))
+    write_json(os.path.join(out_dir, "report.json"), rep)
+    write_atomic(os.path.join(out_dir, "report.md"), summary_md(rep))
     plot(rep, os.path.join(out_dir, "error_vs_runtime.png"))
     return rep

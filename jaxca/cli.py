@@ -11,6 +11,8 @@ import numpy as np
 
 from jaxca import metrics, scenes
 from jaxca.engine import simulate, trajectory
+from jaxca.engine.memory import check_fits
+from jaxca.outputs import check_file, prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules import RULES, get_rule
 from jaxca.rules.friction import check_disorder, check_mu, with_disorder
@@ -24,10 +26,12 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def run_main(parser, argv, job, render) -> int:
+def run_main(parser, argv, job, render, interrupted=None) -> int:
     """Parse, run ``job(args) -> dict``, print JSON (``--json``) or ``render(args, out)``.
 
-    A ``ValueError`` or ``OSError`` becomes a one-line message and exit 2.
+    A ``ValueError`` or ``OSError`` becomes a one-line message and exit 2;
+    Ctrl-C a one-line message (``interrupted(args)``, if given, says what
+    was kept and how to go on) and exit 130.
     """
     args = parser.parse_args(argv)
     try:
@@ -35,6 +39,11 @@ def run_main(parser, argv, job, render) -> int:
     except (ValueError, OSError) as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        extra = interrupted(args) if interrupted else None
+        print(f"\n{parser.prog}: interrupted" + (f"; {extra}" if extra else "; no result was written"),
+              file=sys.stderr)
+        return 130
     print(json.dumps(out, indent=2) if args.json else render(args, out))
     return 0
 
@@ -75,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rule", choices=sorted(RULES), default="moore",
                    help="neumann (Table 1), moore (Table 2; on a 3D scene the cubic-lattice rule moore3d), friction"
                         " (Section 4: Moore + H > mu N; on a 3D scene friction3d, H a 2-vector)")
-    s.add_argument("--seeds", type=_pos_int, default=256, help="ensemble size")
+    s.add_argument("--seeds", type=_pos_int, default=None, help="ensemble size (default 256; not for the tilt scene)")
     s.add_argument("--seed", type=_seed, default=0, help="base seed; member i uses fold_in(key(seed), i)")
     s.add_argument("--width-cells", type=_pos_int, default=None,
                    help="cylinder block width, cells of 3.5 mm (default 21 = 71.5 mm)")
@@ -85,13 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cylinder domain width in cells (default: block + 2 x height, the Moore run-out bound)")
     s.add_argument("--lift-speed", type=float, default=None,
                    help="cylinder pipe lift speed, rows per step (default: pipe removed at t = 0)")
-    s.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"],
-                   help="friction rule: grain-grain coefficient (Table 4)")
-    s.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"],
-                   help="friction rule: grain-floor coefficient (Table 4)")
-    s.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"],
-                   help="friction rule: grain-wall coefficient (not measured in the paper; used only where"
-                        " the scene has walls)")
+    s.add_argument("--mu-grain", type=float, default=None,
+                   help=f"friction rule: grain-grain coefficient (default {MEASURED_MU['mu_grain']:g}, Table 4)")
+    s.add_argument("--mu-floor", type=float, default=None,
+                   help=f"friction rule: grain-floor coefficient (default {MEASURED_MU['mu_floor']:g}, Table 4)")
+    s.add_argument("--mu-wall", type=float, default=None,
+                   help=f"friction rule: grain-wall coefficient (default {MEASURED_MU['mu_wall']:g}; not measured in"
+                        " the paper; used only where the scene has walls)")
     s.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
                    help="friction rule: quenched friction disorder, each site's mu times exp(sigma xi - sigma^2/2),"
                         " xi standard normal, drawn once per member and site (default: none, the paper's rule;"
@@ -99,10 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tilt-substrate", choices=("floor", "grain"), default=None,
                    help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
     s.add_argument("--tilt-layers", type=_pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
-    s.add_argument("--max-steps", type=_nonneg_int, default=2000, help="step cap")
-    s.add_argument("--backend", choices=("dense", "packed"), default="dense",
+    s.add_argument("--max-steps", type=_nonneg_int, default=None, help="step cap (default 2000; not for the tilt"
+                   " scene, which finds its angle by bisection)")
+    s.add_argument("--backend", choices=("dense", "packed"), default=None,
                    help="dense: any rule, one bool per cell; packed: neumann and moore only, 32 seeds per"
-                        " uint32 word (30x dense at 1024 seeds; its own random stream)")
+                        " uint32 word (30x dense at 1024 seeds; its own random stream); default dense")
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
     s.add_argument("--animate", metavar="PATH", default=None,
@@ -142,41 +152,50 @@ def build_parser() -> argparse.ArgumentParser:
 def run_bench(args) -> dict:
     from jaxca import bench
 
+    if args.out:
+        prepare_dir(args.out)
     rep = bench.run_bench(quick=args.quick, progress=not args.quiet)
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "bench.json"), "w") as fh:
-            json.dump(rep, fh, indent=2)
-        with open(os.path.join(args.out, "bench.md"), "w") as fh:
-            fh.write(bench.markdown(rep))
+        write_json(os.path.join(args.out, "bench.json"), rep)
+        write_atomic(os.path.join(args.out, "bench.md"), bench.markdown(rep))
     return rep
 
 
 def _parse_range(text):
+    """``NAME=START:STOP:NUM`` -> ``(name, start, stop, num)``, checked; the values are made by :func:`_values`."""
     try:
         name, rng = text.split("=")
         a, b, n = rng.split(":")
-        n = int(n)
-        if n < 1:
+        n, a, b = int(n), float(a), float(b)
+        if n < 1 or not (np.isfinite(a) and np.isfinite(b)):
             raise ValueError
-        return name.strip(), np.linspace(float(a), float(b), n)
+        return name.strip(), a, b, n
     except ValueError:
-        raise ValueError(f"--param must look like mu_floor=0.1:1.2:12, got {text!r}") from None
+        raise ValueError(f"--param must look like mu_floor=0.1:1.2:12 (finite ends, NUM >= 1), got {text!r}") from None
+
+
+def _values(spec):
+    _, a, b, n = spec
+    return np.linspace(a, b, n)
 
 
 def run_sweep(args) -> dict:
     from jaxca.sweeps import plot_sweeps, sweep
 
-    _check_plot_path(args.plot)
+    if args.plot:
+        check_file(args.plot, ".png", "--plot")
     specs = [_parse_range(t) for t in (args.param or ["mu_floor=0.1:1.2:12", "mu_grain=0.3:1.5:13"])]
     fixed = _mu(args)
     rule = get_rule("friction")
-    if args.disorder is not None or any(name == "disorder" for name, _ in specs):
+    if args.disorder is not None or any(spec[0] == "disorder" for spec in specs):
         rule = with_disorder(rule)
         fixed["disorder"] = 0.0 if args.disorder is None else _disorder(args.disorder)
     scene = scenes.cylinder(args.width_cells, args.height_cells, margin=3 * args.height_cells)
+    for name, *_, n in specs:  # one compiled ensemble per sweep: refuse one that cannot fit, before any value is made
+        check_fits(scene.shape, rule, n * args.seeds, what=f"the sweep of {name} ({n:,} values x {args.seeds} seeds)")
     results = []
-    for name, values in specs:
+    for spec in specs:
+        name, values = spec[0], _values(spec)
         if name not in rule.param_names:
             raise ValueError(f"unknown parameter {name!r}; choose from {rule.param_names}")
         if name == "mu_wall" and not scene.has_solid:
@@ -223,8 +242,17 @@ def _check_flags(args):
         for f in flags:
             if getattr(args, f) is not None:
                 raise ValueError(f"--{f.replace('_', '-')} applies to the {scene} scene, not {args.scene}")
-    if args.scene == "tilt" and args.plot:
-        raise ValueError("--plot is not available for the tilt scene (its result is one angle)")
+    if args.scene == "tilt":
+        for f in ("plot", "animate", "seeds", "max_steps", "backend"):
+            if getattr(args, f) is not None:
+                raise ValueError(f"--{f.replace('_', '-')} does not apply to the tilt scene (its result is one onset"
+                                 " angle, found by bisection on one lattice)")
+    friction = args.rule.startswith("friction")  # friction, or friction3d on the 3D scene
+    for f in ("mu_grain", "mu_floor", "mu_wall", "disorder"):
+        if getattr(args, f) is not None and not friction:
+            raise ValueError(f"--{f.replace('_', '-')} is a friction-rule option; the {args.rule} rule does not"
+                             " read it")
+
     if args.scene == "tilt" and args.disorder is not None:
         raise ValueError("--disorder is not available for the tilt scene (it measures one mu's onset angle)")
 
@@ -253,7 +281,7 @@ def _disorder(sigma) -> float:
 
 
 def _mu(args) -> dict:
-    mu = {"mu_grain": args.mu_grain, "mu_floor": args.mu_floor, "mu_wall": args.mu_wall}
+    mu = {k: MEASURED_MU[k] if getattr(args, k) is None else getattr(args, k) for k in ("mu_grain", "mu_floor", "mu_wall")}
     for k, v in mu.items():
         check_mu(k.replace("_", "-"), v)
     return mu
@@ -271,20 +299,21 @@ def run_tilt(args) -> dict:
             "resolution_deg": out["resolution_deg"], "wall_s": time.perf_counter() - t0}
 
 
-def _check_plot_path(path):
-    if path:
-        folder = os.path.dirname(os.path.abspath(path))
-        if not os.path.isdir(folder):
-            raise ValueError(f"cannot write {path}: folder {folder} does not exist")
-
-
 def run_simulate(args) -> dict:
     _check_flags(args)
-    _check_plot_path(args.plot)
-    _check_plot_path(args.animate)
+    if args.plot:
+        check_file(args.plot, ".png", "--plot")
+    if args.animate:
+        check_file(args.animate, ".gif", "--animate")
     if args.scene == "tilt":
         return run_tilt(args)
+    args.seeds = 256 if args.seeds is None else args.seeds
+    args.max_steps = 2000 if args.max_steps is None else args.max_steps
+    args.backend = args.backend or "dense"
     scene = _make_scene(args)
+    if args.mu_wall is not None and not scene.has_solid:
+        raise ValueError(f"--mu-wall has no effect on the {args.scene} scene: it has no walls"
+                         + (" (the pipe's walls exist only with --lift-speed)" if args.scene == "cylinder" else ""))
     rule = get_rule({"moore": "moore3d", "friction": "friction3d"}.get(args.rule, args.rule)
                     if scene.ndim == 3 else args.rule)
     if args.disorder is not None:

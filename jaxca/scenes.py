@@ -30,6 +30,7 @@ from typing import Optional
 import jax.numpy as jnp
 import numpy as np
 
+from jaxca.engine.memory import check_fits
 from jaxca.lattice import row_index
 from jaxca.paper import PIPE_DIAMETER_MM
 
@@ -194,6 +195,12 @@ def _positive_int(name, value, minimum=1):
     return int(value)
 
 
+def _check_lattice(shape) -> None:
+    """``ValueError`` before any array is made when one friction member on ``shape`` would not fit into memory."""
+    check_fits(shape, "friction3d" if len(shape) == 3 else "friction", 1, what=f"a lattice of {' x '.join(map(str, shape))}"
+               " cells", chunked=False)
+
+
 def cylinder(
     width: int = 21,
     height: int = 14,
@@ -230,6 +237,7 @@ def cylinder(
             f" (needs at least {min_width}: a free column each side"
             + (" plus the pipe walls)" if lift_speed is not None else ")")
         )
+    _check_lattice((height, domain_width))
     x0 = (domain_width - width) // 2
     init = np.zeros((height, domain_width), bool)
     init[:, x0 : x0 + width] = True
@@ -276,6 +284,7 @@ def cylinder3d(diameter: float = PIPE_DIAMETER_MM / 3.5, height: int = 14, margi
     margin = height if margin is None else _positive_int("margin", margin, 0)
     span = int(np.ceil(diameter))
     n = span + 2 * margin
+    _check_lattice((height, n, n))
     c = (n - 1) / 2.0
     x = np.arange(n) - c
     disc = (x[:, None] ** 2 + x[None, :] ** 2) <= (diameter / 2.0) ** 2

@@ -178,7 +178,12 @@ def _load_checkpoint(path, settings, state, names):
             slots = [ck[f"s{i}"] for i in range(len(leaves))]
     except (KeyError, zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
         raise ValueError(f"checkpoint {path} is unreadable or from an older version ({e}); rerun without --resume")
-    saved = json.loads(str(d["settings"]))
+    try:
+        saved = json.loads(str(d["settings"]))
+    except json.JSONDecodeError:
+        raise ValueError(f"checkpoint {path}: its settings are not valid JSON (the file was edited or damaged);"
+                         " rerun without --resume") from None
+    _check_fields(path, d, leaves, slots, len(names))
     if saved != settings:
         diff = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
         raise ValueError(f"checkpoint {path} was written by a different fit (differs in {', '.join(diff)});"
@@ -186,6 +191,31 @@ def _load_checkpoint(path, settings, state, names):
     rows = [TraceRow.from_flat(row, names, h, e) for row, h, e in
             zip(d["trajectory"].tolist(), d["history"].tolist(), d["edge"].tolist())]
     return d["theta"], treedef.unflatten(slots), rows, int(d["iteration"]), d["times"].tolist()
+
+
+def _check_fields(path, d, leaves, slots, n_names):
+    """Every field of a checkpoint has the shape and dtype :func:`_save_checkpoint` writes; ``ValueError`` else."""
+    def bad(what):
+        return ValueError(f"checkpoint {path}: {what} (the file was edited or damaged); rerun without --resume")
+
+    it = d["iteration"]
+    if it.shape != () or not np.issubdtype(it.dtype, np.integer) or int(it) < 0:
+        raise bad(f"iteration must be an integer >= 0, got {it!r}")
+    k = int(it)
+    want = {"theta": (n_names,), "history": (k,), "edge": (k,), "times": (k,), "trajectory": (k, n_names + 3)}
+    for name, shape in want.items():
+        a = d[name]
+        if name == "trajectory" and k == 0 and a.size == 0:
+            continue  # an empty list of rows saves as shape (0,)
+        if a.shape != shape or not np.issubdtype(a.dtype, np.floating if name != "edge" else np.number):
+            raise bad(f"{name} has shape {a.shape} and dtype {a.dtype}, expected {shape} of numbers")
+    if not np.all(np.isfinite(d["theta"])):
+        raise bad("theta is not finite")
+    for i, (leaf, slot) in enumerate(zip(leaves, slots)):
+        ref = np.asarray(leaf)
+        if slot.shape != ref.shape or slot.dtype != ref.dtype:
+            raise bad(f"optimizer slot s{i} has shape {slot.shape} and dtype {slot.dtype}, expected {ref.shape}"
+                      f" of {ref.dtype}")
 
 
 def saved_iterations(checkpoint) -> int | None:

@@ -55,6 +55,7 @@ from calibrate.estimators.score import score_gradient
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.lattice import CELL_MM
 from jaxca.paper import MEASURED_MU
+from jaxca.scenes import Scene
 from jaxca.rules.friction import check_disorder, check_mu
 
 __all__ = ["DISORDER", "cma_fit", "grid_fit", "newton_fit", "reachability_warning", "relaxed_fit", "score_fit",
@@ -124,10 +125,24 @@ def _check_resume_iters(iters, checkpoint, resume):
         raise ValueError(f"checkpoint {checkpoint} already has {done} iterations; ask for --iters >= {done}")
 
 
+def _check_common(target, seed, scene):
+    """The arguments every fit takes: a :class:`Target`, a seed in [0, 2**32), a jaxca Scene or ``None``."""
+    if not isinstance(target, Target):
+        raise ValueError(f"target must be a calibrate.targets.Target (width_mm, height_mm, weights), got"
+                         f" {type(target).__name__} {target!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
+    if scene is not None and not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a jaxca Scene (jaxca.scenes) or None, got {type(scene).__name__}")
+
+
 def _check_relaxed_2d(scene):
     if scene.ndim != 2:
         raise ValueError("the relaxed method is 2D only (the mean-field relaxation has no 3D form yet); fit a 3D"
                          " scene with --method score (the stochastic 3D rule's gradient), grid or cma")
+    if scene.name != "cylinder":
+        raise ValueError(f"the relaxed method's twin is built for the pipe-lift cylinder (2D), not the {scene.name}"
+                         " scene; fit other scenes with the exact CA (newton, grid or cma)")
 
 
 def _scene_id(scene):
@@ -237,6 +252,7 @@ def grid_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, sta
         disorder sigma of the exact CA (``mu`` then records it).
     """
     names, base = _start(names, start, bounded=False, disorder=disorder)
+    _check_common(target, seed, scene)
     _check_ints({"points": 2}, points=points, rounds=rounds, seeds=seeds, validate_seeds=validate_seeds)
     box = {n: list(BOUNDS[n]) for n in names}
     record = {}
@@ -282,6 +298,7 @@ def cma_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, star
     except ImportError as e:
         raise ValueError("the CMA-ES baseline needs the 'cma' package: pip install 'jaxca[baseline]'") from e
     names, base = _start(names, start, disorder=disorder)
+    _check_common(target, seed, scene)
     _check_ints({"seeds": 2}, iters=iters, popsize=popsize, seeds=seeds, validate_seeds=validate_seeds)
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be finite and > 0, got {sigma}")
@@ -316,6 +333,7 @@ def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, st
     stochastic ensemble of ``seeds`` members over a fixed horizon of ``steps``.
     """
     names, base = _start(names, start)
+    _check_common(target, seed, scene)
     _check_ints({"seeds": 2}, iters=iters, seeds=seeds, validate_seeds=validate_seeds, steps=steps)
     _check_adam(lr, tau)
     _check_resume_iters(iters, checkpoint, resume)
@@ -329,7 +347,7 @@ def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, st
                     resume=resume, progress=progress, label="stochastic",
                     settings={"target": _target_id(target), "seeds": seeds, "steps": steps, "seed": seed,
                               "scene": _scene_id(scene)})
-    runs = iters - run.first
+    runs = iters  # every iteration, those before a resume too, as wall_s counts them (each runs the same ensemble)
     return _finish("score", run.mu, run.rows, run.times, target=target, validate_seeds=validate_seeds, seed=seed,
                    scene=scene, names=names, iterations=iters, calls=runs, members=runs * seeds)
 
@@ -355,6 +373,7 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
     result.
     """
     names, base = _start(names, start)
+    _check_common(target, seed, scene)
     _check_ints(iters=iters, validate_seeds=validate_seeds, steps=steps, check_seeds=check_seeds)
     _check_adam(lr, tau)
     if residual not in ("exact", "relaxed"):
@@ -385,12 +404,11 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
         valid = [c for c in checks if c["loss"] is not None]
         if valid:
             mu = dict(base, **min(valid, key=lambda c: c["loss"])["mu"])
-    runs = iters - run.first
+    runs = iters  # every iteration, those before a resume too, as wall_s counts them (each runs the same ensembles)
     return _finish("relaxed", mu, run.rows, run.times, target=target, validate_seeds=validate_seeds, seed=seed,
                    scene=scene, names=names, iterations=iters, calls=runs * (2 if exact_residual else 1),
                    members=runs * check_seeds * exact_residual, checks=checks,
-                   cum_members=([check_seeds * (k + 1) for k in range(len(run.rows))]
-                                if exact_residual and run.first == 0 else None))  # resumed: earlier members unknown
+                   cum_members=([check_seeds * (k + 1) for k in range(len(run.rows))] if exact_residual else None))
 
 
 # ------------------------------------------------------------------ the main job: Gauss-Newton on the exact CA
@@ -514,6 +532,7 @@ def newton_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, s
       max_step: the trust region, in mu, per coefficient and iteration.
     """
     names, base = _start(names, start, disorder=disorder)
+    _check_common(target, seed, scene)
     _check_ints({"seeds": 2}, iters=iters, seeds=seeds, validate_seeds=validate_seeds)
     for n, v, lo, hi in (("h", h, 0.0, 0.2), ("max_step", max_step, 0.0, 1.4)):  # 2 h fits in every box
         if not (np.isfinite(v) and lo < v <= hi):

@@ -18,7 +18,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 def fit(name, *argv):
     out = os.path.join(HERE, name)
-    rc = main(["fit", "--dim", "2", "--out", out, "--json", *argv])  # the 2D runs of issue 4 (3D: run3d.py)
+    rc = main(["fit", "--dim", "2", "--out", out, "--force", "--json", *argv])  # the 2D runs of issue 4 (3D: run3d.py)
     if rc:
         sys.exit(rc)
     with open(os.path.join(out, "fit.json")) as fh:

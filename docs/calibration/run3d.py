@@ -42,7 +42,7 @@ TRUTH = {"mu_grain": 0.6, "mu_floor": 0.3}
 def fit(name, *argv):
     out = os.path.join(HERE, name)
     t = time.perf_counter()
-    rc = main(["fit", "--out", out, "--json", *argv])
+    rc = main(["fit", "--out", out, "--force", "--json", *argv])
     if rc:
         sys.exit(rc)
     with open(os.path.join(out, "fit.json")) as fh:

@@ -11,6 +11,7 @@ Both stop by the one settle test of :mod:`jaxca.engine.settle`.
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from typing import Mapping, Optional
@@ -19,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.engine import packed
+from jaxca.engine import memory, packed
 from jaxca.engine.devices import place
 from jaxca.engine.params import check_int, resolve_params
 from jaxca.engine.settle import dense_runner, run_chunks, settled_members, start_carry
@@ -123,7 +124,7 @@ def simulate(
         run ends when every other member has settled.  For searches that
         discard such members anyway (the calibration's grid and CMA-ES).
     """
-    check_shape(scene, rule)
+    check_scene_rule(scene, rule)
     if stop_at_edge and backend != "dense":
         raise ValueError("stop_at_edge applies to the dense backend")
     if backend not in BACKENDS:
@@ -146,16 +147,14 @@ def simulate(
     elif member_offset:
         raise ValueError("member_offset applies to seed and seeds, not to explicit keys")
     else:
-        n = keys.shape[0]
+        n = check_keys(keys)
     max_steps = check_int("max_steps", max_steps, 0, 2**31 - 1)
     chunk = check_int("chunk", chunk, 1)
-    occ0 = np.asarray(scene.init if init is None else init, dtype=bool)
-    if occ0.shape == scene.shape:
-        occ0 = np.broadcast_to(occ0, (n, *scene.shape))
-    if occ0.shape != (n, *scene.shape):
-        raise ValueError(f"init must have shape {scene.shape} or {(n, *scene.shape)}, got {occ0.shape}")
-    if np.any(occ0 & scene.solid) or (scene.pipe is not None and np.any(occ0 & scene.pipe)):
-        raise ValueError("initial grains overlap solid cells")
+    # Chunks of members give the one run's result only where a member that made no move has settled for good,
+    # and where no member's stop depends on the others': the threshold and gravity rules, without stop_at_edge.
+    chunkable = backend == "dense" and not stop_at_edge and getattr(rule, "decide", "threshold") != "random"
+    memory.check_fits(scene.shape, rule, n, backend, what=f"an ensemble of {n:,} members", chunked=chunkable)
+    occ0 = _check_init(scene, init, n)
     p = resolve_params(scene, rule, params, n)
 
     t0 = time.perf_counter()
@@ -165,18 +164,27 @@ def simulate(
     else:
         if keys is None:
             keys = ensemble_keys(seed, n, member_offset)
-        occ, keys_, *pp = place([occ0, keys] + [p[k] for k in sorted(p)], n, devices)
-        p_ = dict(zip(sorted(p), pp))
-        m = occ.shape[0]
-        carry = (occ, *start_carry(m))
         run = dense_runner(scene, rule, stop_at_edge)
+        size = memory.members_per_chunk(scene.shape, rule, n) if chunkable else n
+        if size < n and progress:
+            print(f"  {n:,} members do not fit into memory at once: running them {size:,} at a time",
+                  file=sys.stderr)
+        parts = []
+        for a in range(0, n, size):  # members are independent: a chunk runs exactly as it would in one run
+            b = min(a + size, n)
+            occ, keys_, *pp = place([occ0[a:b], keys[a:b]] + [p[k][a:b] for k in sorted(p)], b - a, devices)
+            p_ = dict(zip(sorted(p), pp))
 
-        def chunk_run(occ, t, last_move, edge_hit, stop):
-            return run(occ, keys_, p_, t, last_move, edge_hit, stop)
+            def chunk_run(occ, t, last_move, edge_hit, stop, keys_=keys_, p_=p_):
+                return run(occ, keys_, p_, t, last_move, edge_hit, stop)
 
-        occ, t, last_move, edge_hit = run_chunks(chunk_run, carry, max_steps, chunk, progress)
-        occ = np.asarray(jax.block_until_ready(occ))[:n]
-        steps, last_move, edge_hit = int(t), np.asarray(last_move)[:n], np.asarray(edge_hit)[:n]
+            occ, t, last_move, edge_hit = run_chunks(chunk_run, (occ, *start_carry(occ.shape[0])), max_steps,
+                                                     chunk, progress)
+            parts.append((np.asarray(jax.block_until_ready(occ))[:b - a], int(t), np.asarray(last_move)[:b - a],
+                          np.asarray(edge_hit)[:b - a]))
+        occ = np.concatenate([q[0] for q in parts])
+        steps = max(q[1] for q in parts)
+        last_move, edge_hit = (np.concatenate([q[i] for q in parts]) for i in (2, 3))
     wall = time.perf_counter() - t0
     spatial = tuple(range(1, scene.ndim + 1))
     settled = settled_members(scene, p, steps, last_move)
@@ -187,6 +195,52 @@ def simulate(
         mass=occ.sum(axis=spatial), params={k: np.asarray(v) for k, v in p.items()},
         wall_s=wall,
     )
+
+
+def check_scene_rule(scene, rule) -> None:
+    """``ValueError`` unless ``scene`` is a :class:`Scene` and ``rule`` a rule object of its dimension."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a jaxca Scene (jaxca.scenes), got {type(scene).__name__}")
+    if not isinstance(rule, GravityRule):
+        hint = f" (use jaxca.rules.get_rule({rule!r}))" if isinstance(rule, str) else ""
+        raise ValueError(f"rule must be a jaxca rule object, got {type(rule).__name__}{hint}")
+    check_shape(scene, rule)
+
+
+def check_keys(keys) -> int:
+    """The ensemble size of ``keys``: a 1-D array of typed PRNG keys (:func:`ensemble_keys`); ``ValueError`` else."""
+    dtype = getattr(keys, "dtype", None)
+    if dtype is None or not jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key) or np.ndim(keys) != 1 or not len(keys):
+        raise ValueError(f"keys must be a non-empty 1-D array of PRNG keys (jaxca.engine.ensemble_keys), got "
+                         f"{type(keys).__name__} of dtype {dtype} and shape {getattr(keys, 'shape', None)}")
+    return int(keys.shape[0])
+
+
+def _check_init(scene: Scene, init, n: int) -> np.ndarray:
+    """bool ``(n, *shape)`` initial grains: ``scene.init``, or ``init`` if it is bool or holds only 0 and 1.
+
+    Anything else (probabilities, NaN, other values) is refused rather than
+    cast: a cast would turn every nonzero value into a grain.
+    """
+    if init is None:
+        occ0 = np.asarray(scene.init, dtype=bool)
+    else:
+        a = np.asarray(init)
+        if a.dtype != bool:
+            if not (np.issubdtype(a.dtype, np.number) and a.size and np.all((a == 0) | (a == 1))):
+                bad = a.reshape(-1)[~((a == 0) | (a == 1)).reshape(-1)] if np.issubdtype(a.dtype, np.number) else a
+                first = f", e.g. {bad.reshape(-1)[0]!r}" if np.size(bad) else ""
+                raise ValueError(f"init must be a bool array or hold only 0 and 1 (one grain per cell), got dtype"
+                                 f" {a.dtype}{first}")
+            a = a.astype(bool)
+        occ0 = a
+    if occ0.shape == scene.shape:
+        occ0 = np.broadcast_to(occ0, (n, *scene.shape))
+    if occ0.shape != (n, *scene.shape):
+        raise ValueError(f"init must have shape {scene.shape} or {(n, *scene.shape)}, got {occ0.shape}")
+    if np.any(occ0 & scene.solid) or (scene.pipe is not None and np.any(occ0 & scene.pipe)):
+        raise ValueError("initial grains overlap solid cells")
+    return occ0
 
 
 def trajectory(scene: Scene, rule: GravityRule, *, seed: int = 0, member: int = 0, params: Optional[Mapping] = None,
@@ -203,7 +257,7 @@ def trajectory(scene: Scene, rule: GravityRule, *, seed: int = 0, member: int = 
     ``max_steps``.  The loop runs ``every`` steps per compiled call and
     brings one frame to the host between calls.
     """
-    check_shape(scene, rule)
+    check_scene_rule(scene, rule)
     max_steps = check_int("max_steps", max_steps)
     every = check_int("every", every, 1)
     member = check_int("member", member)
