@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxca.lattice import neighbour
-from jaxca.rules.base import Context, GravityRule
+from jaxca.rules.base import Context, GravityRule, materialise
 from jaxca.scenes import Scene
 
 
@@ -192,10 +192,13 @@ def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
         extra = None if extra_spec is None else bit_field(bits, extra_spec)
         site = site_bits(key, occ.shape) if rule.site_bits else None
         ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued,
-                      extra, site)
-        choice, aux = rule.propose(ctx)
+                      extra, site, t)
+        # The proposals and the accepted moves are stored once each (materialise), not recomputed by every
+        # fusion that reads them: docs/performance.md.
+        choice, aux = materialise(rule.propose(ctx), t)
         prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
-        movers = rule.followers(ctx, aux, accept(choice, rule.moves, rule.ranks, prio))
+        acc = materialise(accept(choice, rule.moves, rule.ranks, prio), t)
+        movers = rule.followers(ctx, aux, acc)
         new = State(commit(occ, movers, rule.moves), t + 1)
         return (new, aux) if with_aux else new
 

@@ -5,6 +5,7 @@ import abc
 from dataclasses import dataclass
 from typing import Callable, NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
 
 from jaxca.lattice import Offset
@@ -42,6 +43,24 @@ class Context(NamedTuple):
     glued: Optional[jnp.ndarray] = None
     extra: Optional[jnp.ndarray] = None
     site: Optional[jnp.ndarray] = None
+    t: Optional[jnp.ndarray] = None
+
+
+def materialise(x, t):
+    """``x`` itself, stored once: passed through a conditional on the (unbatched) step count ``t``.
+
+    XLA's CPU fusion otherwise recomputes a long chain of mask arithmetic
+    inside every consumer of it (one fusion of the friction step held 269
+    operations); a conditional's operands and results are buffers, so the
+    chain is computed once.  The predicate ``t >= 0`` always holds (step
+    counts are never negative), so the result is ``x`` bit for bit.  With
+    ``t`` ``None`` (a rule called outside the engine) ``x`` is returned as
+    it is; under a ``vmap`` that batches ``t`` the conditional becomes a
+    select of ``x``, which is still ``x``.
+    """
+    if t is None:
+        return x
+    return jax.lax.cond(t >= 0, lambda v: v, lambda v: jax.tree.map(jnp.zeros_like, v), x)
 
 
 @dataclass(frozen=True)

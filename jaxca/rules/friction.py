@@ -79,7 +79,7 @@ import numpy as np
 from jaxca.forces import PUSH_K, directions, force_pass, offset
 from jaxca.lattice import neighbour, scan_x
 from jaxca.paper import MEASURED_MU
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import GravityRule, materialise
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
 
@@ -428,9 +428,10 @@ class FrictionRule(GravityRule):
 
     def propose(self, ctx):
         shape = ctx.occ.shape
-        choice = self.gravity.propose(ctx)[0]
-        f = self.forces(ctx)
-        trains, logps = zip(*[self._trains(ctx, f, axis) for axis in self.axes])
+        # Stored once each (materialise): the gravity moves, the forces and the trains feed many later fusions.
+        choice = materialise(self.gravity.propose(ctx)[0], ctx.t)
+        f = materialise(self.forces(ctx), ctx.t)
+        trains, logps = materialise(tuple(zip(*[self._trains(ctx, f, axis) for axis in self.axes])), ctx.t)
         if len(self.axes) > 1:
             trains = self._one_direction(ctx, f, trains)
         for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip(self.axes, trains)):
@@ -454,6 +455,7 @@ class FrictionRule(GravityRule):
             goes.append(_unlines(in_p & jnp.take_along_axis(acc_p, end_p, axis=-1), shape, axis))
             goes.append(_unlines(flip(in_m & jnp.take_along_axis(acc_m, end_m, axis=-1)), shape, axis))
         out = list(accepted)
+        goes = materialise(goes, ctx.t)
         out[self.first_slide - 1:] = _carry_stacks(ctx, accepted, self.moves, goes, contact_mu)
         return out
 
