@@ -143,8 +143,6 @@ def run_report(args) -> dict:
         raise ValueError("--reuse keeps an earlier report's measurements; --quick would measure again (give one)")
     if args.reuse and not os.path.isfile(args.reuse):
         raise ValueError(f"--reuse {args.reuse}: no such file")
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ValueError(f"--out {args.out}: exists and is not a folder")
     return build_report(args.out, quick=args.quick, progress=not args.quiet, fits_dir=args.fits,
                         gradcheck_dir=args.gradcheck, reuse=args.reuse)
 
@@ -334,8 +332,6 @@ def run_fit(args) -> dict:
     fill_dim_defaults(args)
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
-    if not 0 <= args.seed < 2**32:
-        raise ValueError(f"seed must be in [0, 2**32), got {args.seed}")
     if args.resume and not args.out:
         raise ValueError("--resume needs --out DIR (the checkpoint lives there)")
     # Every flag is checked up front, whichever method it belongs to.
@@ -359,7 +355,7 @@ def run_fit(args) -> dict:
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
     warning = reachability_warning(target, scene)
-    n_pts = {"newton": 2 * len(names) + 1, "grid": (args.points or 2) ** len(names), "cma": args.popsize}
+    n_pts = {"newton": 2 * len(names) + 1, "grid": args.points ** len(names), "cma": args.popsize}
     biggest = max(args.seeds * n_pts.get(args.method, 1), args.validate_seeds)
     check_fits(scene.shape, rule_for(scene, True), biggest, what=f"the fit's largest ensemble ({biggest:,} members)")
     aside = _check_out_folder(args) if args.out else []

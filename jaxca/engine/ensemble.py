@@ -225,15 +225,14 @@ def _check_init(scene: Scene, init, n: int) -> np.ndarray:
     if init is None:
         occ0 = np.asarray(scene.init, dtype=bool)
     else:
-        a = np.asarray(init)
-        if a.dtype != bool:
-            if not (np.issubdtype(a.dtype, np.number) and a.size and np.all((a == 0) | (a == 1))):
-                bad = a.reshape(-1)[~((a == 0) | (a == 1)).reshape(-1)] if np.issubdtype(a.dtype, np.number) else a
-                first = f", e.g. {bad.reshape(-1)[0]!r}" if np.size(bad) else ""
+        occ0 = np.asarray(init)
+        if occ0.dtype != bool:
+            binary = np.issubdtype(occ0.dtype, np.number) and (occ0 == 0) | (occ0 == 1)
+            if not (occ0.size and np.all(binary)):
+                first = f", e.g. {occ0[~binary].flat[0]!r}" if np.ndim(binary) and not np.all(binary) else ""
                 raise ValueError(f"init must be a bool array or hold only 0 and 1 (one grain per cell), got dtype"
-                                 f" {a.dtype}{first}")
-            a = a.astype(bool)
-        occ0 = a
+                                 f" {occ0.dtype}{first}")
+            occ0 = occ0.astype(bool)
     if occ0.shape == scene.shape:
         occ0 = np.broadcast_to(occ0, (n, *scene.shape))
     if occ0.shape != (n, *scene.shape):

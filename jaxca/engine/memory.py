@@ -46,14 +46,21 @@ def _kind(rule) -> str:
     return ("friction" if friction else "gravity") + ("3d" if rule.ndim == 3 else "")
 
 
+def _device_bytes(shape, rule, members: int, backend: str = "dense") -> int:
+    """Bytes of the compiled chunk runner for ``members`` members (the packed backend in groups of 32)."""
+    if backend == "packed":
+        return -(-members // 32) * _cells(shape) * PACKED_BYTES_PER_GROUP_CELL
+    return members * _cells(shape) * DEVICE_BYTES_PER_MEMBER_CELL[_kind(rule)]
+
+
+def _host_bytes(shape, members: int) -> int:
+    """Bytes of the host's copies of ``members`` members' grains (initial and final)."""
+    return members * _cells(shape) * HOST_BYTES_PER_MEMBER_CELL
+
+
 def estimate_bytes(shape, rule, members: int, backend: str = "dense") -> int:
     """Estimated peak bytes of a run of ``members`` members of ``rule`` on a lattice of ``shape``."""
-    cells = _cells(shape)
-    if backend == "packed":
-        device = -(-members // 32) * cells * PACKED_BYTES_PER_GROUP_CELL
-    else:
-        device = members * cells * DEVICE_BYTES_PER_MEMBER_CELL[_kind(rule)]
-    return int(device + members * cells * HOST_BYTES_PER_MEMBER_CELL + FIXED_BYTES)
+    return int(_device_bytes(shape, rule, members, backend) + _host_bytes(shape, members) + FIXED_BYTES)
 
 
 def _read_int(path):
@@ -119,13 +126,15 @@ def gib(n) -> str:
 
 
 def members_per_chunk(shape, rule, members: int, backend: str = "dense", budget=None) -> int:
-    """How many of ``members`` fit into ``budget`` (default :func:`budget_bytes`) at once (at least 1)."""
+    """How many of ``members`` fit into ``budget`` (default :func:`budget_bytes`) at once (at least 1).
+
+    The fixed part of :func:`estimate_bytes` is not asked for: the running
+    process already holds it.
+    """
     budget = budget_bytes() if budget is None else budget
-    if estimate_bytes(shape, rule, members, backend) - FIXED_BYTES <= budget:
-        return members
     step = 32 if backend == "packed" else 1
-    per = max(estimate_bytes(shape, rule, step, backend) - FIXED_BYTES, 1)
-    return max(step, int(budget // per) * step)
+    per = max(_device_bytes(shape, rule, step, backend) + _host_bytes(shape, step), 1)  # one member or group
+    return members if -(-members // step) * per <= budget else max(step, int(budget // per) * step)
 
 
 def check_fits(shape, rule, members: int, backend: str = "dense", what: str = "this run", budget=None,
@@ -135,20 +144,19 @@ def check_fits(shape, rule, members: int, backend: str = "dense", what: str = "t
     With ``chunked`` only one member (a packed group) and the host's copies
     of every member must fit, since :func:`jaxca.engine.simulate` splits
     the rest into chunks; without, the whole ensemble must fit at once.
+    The fixed part of :func:`estimate_bytes` is not asked for (the running
+    process already holds it).
     """
     budget = budget_bytes() if budget is None else budget
-    # The process already runs, so its own memory is gone from what is available: the fixed part is not asked for.
-    need = estimate_bytes(shape, rule, members, backend) - FIXED_BYTES
-    if chunked:
-        unit = 32 if backend == "packed" else 1
-        device_one = estimate_bytes(shape, rule, unit, backend) - FIXED_BYTES - unit * _cells(shape) * \
-            HOST_BYTES_PER_MEMBER_CELL
-        need = device_one + members * _cells(shape) * HOST_BYTES_PER_MEMBER_CELL
+    unit = 32 if backend == "packed" else 1
+    device = _device_bytes(shape, rule, unit if chunked else members, backend)
+    need = device + _host_bytes(shape, members)
     if need > budget:
         rule_name = rule if isinstance(rule, str) else rule.name
-        raise ValueError(f"{what} needs about {gib(need)} ({members:,} member{'s' if members != 1 else ''} of {_cells(shape):,} cells, rule"
-                         f" {rule_name}); only {gib(budget)} can be used now ({USABLE_FRACTION:.0%} of"
-                         f" {gib(budget / USABLE_FRACTION)} available): use fewer members or a smaller lattice")
+        raise ValueError(f"{what} needs about {gib(need)} ({members:,} member{'s' if members != 1 else ''} of"
+                         f" {_cells(shape):,} cells, rule {rule_name}); only {gib(budget)} can be used now"
+                         f" ({USABLE_FRACTION:.0%} of {gib(budget / USABLE_FRACTION)} available): use fewer"
+                         " members or a smaller lattice")
 
 
 def _cells(shape) -> int:
