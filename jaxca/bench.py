@@ -18,7 +18,9 @@ measured in the same run:
   cost, settling detection (steps run against steps needed) and the domain
   sized from the rule's run-out bound instead of a fixed margin.
 * **The main job** (``python -m calibrate fit``, the README's default
-  calibration) end to end, in a fresh process, and where its time goes.
+  calibration) end to end, in a fresh process, and where its time goes:
+  once on an empty compilation cache and once on the cache that run
+  filled (:mod:`jaxca.compile_cache`).
 
 Timing: every jaxca case is called once to compile (warm-up), then timed
 over ``repeat`` calls, each blocked with ``jax.block_until_ready``; the
@@ -306,24 +308,42 @@ def sharding_case(say=print, devices=2):
     return {"devices": devices, "runs": out}
 
 
-def main_job_case(say=print):
-    """``python -m calibrate fit`` in a fresh process, and where its time goes."""
+def _main_job_once(cache):
+    """One ``python -m calibrate fit`` in a fresh process with the compilation cache at ``cache``: its figures."""
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "calibrate", "fit", "--out", d, "--quiet"],
-                              capture_output=True, text=True)
+                              capture_output=True, text=True, env=dict(os.environ, JAXCA_CACHE_DIR=cache))
         wall = time.perf_counter() - t
         if proc.returncode != 0:
             raise RuntimeError(f"the main job failed: {proc.stderr.strip()[-500:]}")
         with open(os.path.join(d, "fit.json")) as fh:
             fit = json.load(fh)
     its = fit.get("iteration_wall_s") or []
-    out = {"name": "main-job", "command": "python -m calibrate fit", "wall_s": wall, "fit_wall_s": fit["wall_s"],
-           "startup_and_import_s": wall - fit["wall_s"], "first_iteration_s": its[0] if its else None,
-           "iterations_s": its[-1] if its else None, "validation_s": fit["wall_s"] - its[-1] if its else None,
-           "iterations": fit.get("iterations")}
-    say(f"  main job: {wall:.1f} s end to end (fit {fit['wall_s']:.1f} s; first iteration, with compilation, "
-        f"{out['first_iteration_s']:.1f} s; validation {out['validation_s']:.1f} s)")
+    return {"wall_s": wall, "fit_wall_s": fit["wall_s"], "startup_and_import_s": wall - fit["wall_s"],
+            "first_iteration_s": its[0] if its else None, "iterations_s": its[-1] if its else None,
+            "validation_s": fit["wall_s"] - its[-1] if its else None, "iterations": fit.get("iterations"),
+            "mu": fit.get("mu")}
+
+
+def main_job_case(say=print):
+    """``python -m calibrate fit`` in a fresh process, and where its time goes.
+
+    Run twice: first on an empty compilation cache (a machine's first run:
+    every runner compiled), then again on the cache the first run filled
+    (:mod:`jaxca.compile_cache`, every later run).  The top-level figures
+    are the first run's; ``warm`` holds the second's, and both must find
+    the same mu (a cached executable is the compiled one).
+    """
+    with tempfile.TemporaryDirectory() as cache:
+        cold = _main_job_once(cache)
+        warm = _main_job_once(cache)
+    if warm["mu"] != cold["mu"]:
+        raise RuntimeError(f"the main job found {warm['mu']} on a warm cache but {cold['mu']} on an empty one")
+    out = {"name": "main-job", "command": "python -m calibrate fit", **cold, "warm": warm}
+    say(f"  main job: {cold['wall_s']:.1f} s end to end (fit {cold['fit_wall_s']:.1f} s; first iteration, with "
+        f"compilation, {cold['first_iteration_s']:.1f} s; validation {cold['validation_s']:.1f} s); "
+        f"{warm['wall_s']:.1f} s on a warm compilation cache")
     return out
 
 
@@ -410,6 +430,9 @@ def markdown(rep) -> str:
         lines += ["", f"Main job (`{j['command']}`): {j['wall_s']:.1f} s end to end: start-up and imports "
                       f"{j['startup_and_import_s']:.1f} s, first iteration (compilation included) "
                       f"{j['first_iteration_s']:.1f} s, all {j['iterations']} iterations {j['iterations_s']:.1f} s, "
-                      f"validation {j['validation_s']:.1f} s."]
+                      f"validation {j['validation_s']:.1f} s (compiling every runner: an empty compilation cache)."
+                      + (f" Again with the compilation cache the first run filled: {j['warm']['wall_s']:.1f} s (first "
+                         f"iteration {j['warm']['first_iteration_s']:.1f} s, validation "
+                         f"{j['warm']['validation_s']:.1f} s), the same mu." if j.get("warm") else "")]
     lines.append(f"\nBench wall time {rep['wall_s']:.0f} s.")
     return "\n".join(lines) + "\n"

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from jaxca import metrics, scenes
+from jaxca import compile_cache, metrics, scenes
 from jaxca.engine import simulate, trajectory
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import check_file, prepare_dir, write_atomic, write_json
@@ -31,9 +31,12 @@ def run_main(parser, argv, job, render, interrupted=None) -> int:
 
     A ``ValueError`` or ``OSError`` becomes a one-line message and exit 2;
     Ctrl-C a one-line message (``interrupted(args)``, if given, says what
-    was kept and how to go on) and exit 130.
+    was kept and how to go on) and exit 130.  Compiled runners are kept in
+    the persistent compilation cache (:mod:`jaxca.compile_cache`;
+    ``JAXCA_CACHE_DIR=off`` turns it off).
     """
     args = parser.parse_args(argv)
+    compile_cache.enable()
     try:
         out = job(args)
     except (ValueError, OSError) as e:

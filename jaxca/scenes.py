@@ -24,6 +24,8 @@ Scenes:
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -157,6 +159,17 @@ class Scene:
 
         return solid_at
 
+    def lower(self, h: int) -> "Scene":
+        """The scene's ``h`` lowest layers with its geometry final: its static solid, no pipe (a cropped run).
+
+        For a run whose pipe is gone and whose grains all lie below layer
+        ``h``: grains never move up, so the layers above stay empty, and a
+        step of this scene gives the full scene's step on those layers bit
+        for bit (:func:`jaxca.engine.settle.run_to_rest`).  Cached: equal
+        arguments give the same object, so a cropped runner compiles once.
+        """
+        return _lower(self, int(h))
+
     def schedule_done(self):
         """``done(t, params) -> bool``: is the solid geometry final at step ``t``?  ``None`` without a pipe.
 
@@ -167,6 +180,16 @@ class Scene:
             return None
         top = float(self.pipe_top)
         return lambda t, params: params["lift_speed"] * t.astype(jnp.float32) >= top
+
+
+@functools.lru_cache(maxsize=32)
+def _lower(scene: Scene, h: int) -> Scene:
+    if not 1 <= h <= scene.shape[0]:
+        raise ValueError(f"a scene's lower part must have 1 to {scene.shape[0]} layers, got {h}")
+    (z0, z1), *rest = scene.region
+    return Scene(name=scene.name, init=scene.init[:h], solid=scene.solid[:h], pipe=None, lift_speed=None,
+                 region=((min(z0, h), min(z1, h)), *rest), glued=None if scene.glued is None else scene.glued[:h],
+                 tilt=scene.tilt, info=dict(scene.info, lower_of=scene.shape[0]))
 
 
 def check_lift_speed(v) -> None:

@@ -128,6 +128,7 @@ def test_newton_flags_are_checked_before_any_work(argv, msg, capsys):
     assert msg in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # two small 3D fits through the command line: about 40 s (the default tier's 8-minute budget)
 def test_cli_writes_the_one_cell_range_and_the_comparison_with_the_measured_mu(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4", "--out", str(out)]) == 0

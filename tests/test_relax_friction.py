@@ -88,6 +88,7 @@ def test_relaxed_cylinder_run_conserves_mass_and_narrows_with_mu_floor():
     assert widths[0] > widths[1] > widths[2]
 
 
+@pytest.mark.slow  # 16 gradients of each estimator under debug_nans: about 30 s (the default tier's 8-minute budget)
 def test_gradients_finite_under_debug_nans_and_no_recompile():
     """No NaN or inf in either estimator at tau in {1, 0.1, 0.01, 0.001}; mu and tau never recompile."""
     from calibrate.estimators.score import _estimator as score_estimator

@@ -23,7 +23,7 @@ import numpy as np
 from jaxca.engine import memory, packed
 from jaxca.engine.devices import place
 from jaxca.engine.params import check_int, resolve_params
-from jaxca.engine.settle import dense_runner, run_chunks, settled_members, start_carry
+from jaxca.engine.settle import dense_runner, run_chunks, run_to_rest, settled_members, start_carry
 from jaxca.engine.step import check_shape
 from jaxca.rules.base import GravityRule
 from jaxca.scenes import Scene
@@ -91,6 +91,7 @@ def simulate(
     devices=None,
     member_offset: int = 0,
     stop_at_edge: bool = False,
+    crop: bool = True,
 ) -> Result:
     """Run an ensemble until every member has settled, or ``max_steps``.
 
@@ -123,6 +124,10 @@ def simulate(
         domain's edge (``edge_hit``) no longer keeps the run going, so the
         run ends when every other member has settled.  For searches that
         discard such members anyway (the calibration's grid and CMA-ES).
+      crop: dense backend; once the pipe is gone, run only the layers up
+        to the highest grain (grains never move up), which gives the same
+        result bit for bit (:func:`jaxca.engine.settle.run_to_rest`).
+        ``False`` runs every layer to the end.
     """
     check_scene_rule(scene, rule)
     if stop_at_edge and backend != "dense":
@@ -148,6 +153,8 @@ def simulate(
         raise ValueError("member_offset applies to seed and seeds, not to explicit keys")
     else:
         n = check_keys(keys)
+    if not isinstance(crop, (bool, np.bool_)):
+        raise ValueError(f"crop must be True or False, got {crop!r}")
     max_steps = check_int("max_steps", max_steps, 0, 2**31 - 1)
     chunk = check_int("chunk", chunk, 1)
     # Chunks of members give the one run's result only where a member that made no move has settled for good,
@@ -164,7 +171,6 @@ def simulate(
     else:
         if keys is None:
             keys = ensemble_keys(seed, n, member_offset)
-        run = dense_runner(scene, rule, stop_at_edge)
         size = memory.members_per_chunk(scene.shape, rule, n) if chunkable else n
         if size < n and progress:
             print(f"  {n:,} members do not fit into memory at once: running them {size:,} at a time",
@@ -174,14 +180,9 @@ def simulate(
             b = min(a + size, n)
             occ, keys_, *pp = place([occ0[a:b], keys[a:b]] + [p[k][a:b] for k in sorted(p)], b - a, devices)
             p_ = dict(zip(sorted(p), pp))
-
-            def chunk_run(occ, t, last_move, edge_hit, stop, keys_=keys_, p_=p_):
-                return run(occ, keys_, p_, t, last_move, edge_hit, stop)
-
-            occ, t, last_move, edge_hit = run_chunks(chunk_run, (occ, *start_carry(occ.shape[0])), max_steps,
-                                                     chunk, progress)
-            parts.append((np.asarray(jax.block_until_ready(occ))[:b - a], int(t), np.asarray(last_move)[:b - a],
-                          np.asarray(edge_hit)[:b - a]))
+            occ, t, last_move, edge_hit, _ = run_to_rest(scene, rule, stop_at_edge, occ, keys_, p_, max_steps,
+                                                         chunk, progress, crop)
+            parts.append((occ[:b - a], int(t), np.asarray(last_move)[:b - a], np.asarray(edge_hit)[:b - a]))
         occ = np.concatenate([q[0] for q in parts])
         steps = max(q[1] for q in parts)
         last_move, edge_hit = (np.concatenate([q[i] for q in parts]) for i in (2, 3))

@@ -12,6 +12,19 @@ int32 step count, and per member the int32 step of its last move (-1 before
 any) and a bool "a grain reached a side edge".  A compiled chunk runner
 returns that carry plus ``active``; :func:`run_chunks` calls it on the host,
 ``chunk`` steps at a time, until it is inactive or at ``max_steps``.
+
+**Only the layers that hold grains** (:func:`run_to_rest`).  No rule moves a
+grain up, so once the pipe is gone the ensemble's highest grain never
+rises again, and the layers above it stay empty for the rest of the run.
+An empty layer hands no load down and proposes no move, and the random
+bits of the lower layers are a prefix of the full lattice's (counter-based
+threefry), so a step of the lower part of the scene
+(:meth:`jaxca.scenes.Scene.lower`) is the full step bit for bit.  The runner
+therefore drops the empty top layers when the grains have sunk to at most
+``CROP_FRACTION`` of the height it runs, on lattices of at least
+``CROP_MIN_CELLS`` cells: the 3D rice pipe's 14 layers become 10 at about
+step 50 of 115.  That is one more compilation per ensemble size, which the
+command lines' compilation cache keeps (:mod:`jaxca.compile_cache`).
 """
 from __future__ import annotations
 
@@ -115,14 +128,100 @@ def _cached_dense_runner(scene: Scene, rule: GravityRule, stop_at_edge: bool):
     return jax.jit(run)
 
 
-def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None):
+CROP_MIN_LAYERS = 8
+"""Lattices lower than this are never cropped (little to gain for a compilation)."""
+
+CROP_MIN_CELLS = 16384
+"""Lattices of fewer cells are never cropped: a cropped runner is one more compilation (about 8 s for the 3D
+friction rule), which only a large lattice's steps repay (the 3D scenes, not the 2D sections)."""
+
+CROP_FRACTION = 0.75
+"""Crop when the highest grain's layer count is at most this fraction of the layers being run."""
+
+CROP_EVERY = 16
+"""Steps between two looks at the grains' height while a crop may still come."""
+
+
+def can_crop(scene: Scene) -> bool:
+    """Whether :func:`run_to_rest` may crop runs of ``scene``: large enough, and step bits that are prefixes.
+
+    A lower part's random bits equal the full lattice's first layers only
+    for JAX's counter-based threefry (``jax_threefry_partitionable``, the
+    default); with any other generator runs are never cropped.
+    """
+    prefix = bool(jax.config.jax_threefry_partitionable) and jax.config.jax_default_prng_impl == "threefry2x32"
+    return prefix and scene.shape[0] >= CROP_MIN_LAYERS and int(np.prod(scene.shape)) >= CROP_MIN_CELLS
+
+
+def _height(occ) -> int:
+    """Layers up to the ensemble's highest grain (0 if there is none): ``occ`` bool ``(B, nz, ...)``."""
+    rows = np.asarray(jnp.any(occ, axis=(0,) + tuple(range(2, occ.ndim))))
+    return int(np.nonzero(rows)[0].max()) + 1 if rows.any() else 0
+
+
+def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params, max_steps, chunk,
+                progress=False, crop=True):
+    """Run a placed dense ensemble to rest: ``(occ, t, last_move, edge_hit, heights)``, ``occ`` as numpy.
+
+    The dense runner of ``scene`` in calls of ``chunk`` steps (module
+    docstring), dropping the empty top layers as the grains sink when
+    ``crop`` and :func:`can_crop` allow (then it looks every
+    ``CROP_EVERY`` steps).  ``occ`` bool ``(B, *scene.shape)`` and
+    ``keys``, ``params`` ``(B,)`` placed on the devices; the returned
+    ``occ`` has the full height again.  ``heights`` lists the layer counts
+    run, the full height first.  The result is the uncropped run's bit for
+    bit (``tests/test_crop.py``).
+    """
+    full = scene.shape[0]
+    cropping = crop and can_crop(scene)
+    done_fn = scene.schedule_done()
+    heights = [full]
+    part = scene
+
+    def runner(part):
+        run = dense_runner(part, rule, stop_at_edge)
+        return lambda occ, t, last_move, edge_hit, stop: run(occ, keys, params, t, last_move, edge_hit, stop)
+
+    carry = (occ, *start_carry(occ.shape[0]))
+    while True:
+        step = min(chunk, CROP_EVERY) if cropping else chunk
+        stop = int(max_steps) if not cropping else min(int(max_steps), int(carry[1]) + step)
+        carry = run_chunks(runner(part), carry, stop, step, progress, end_line=False, active_out=True,
+                           total=max_steps)
+        *carry, active = carry
+        t = int(carry[1])
+        if not active or t >= max_steps or not cropping:
+            break
+        geometry_final = done_fn is None or bool(np.all(np.asarray(
+            jax.vmap(done_fn, in_axes=(None, 0))(jnp.int32(t), params))))
+        h = _height(carry[0])
+        if geometry_final and h <= CROP_FRACTION * part.shape[0]:
+            h = max(h, 1)
+            part = scene.lower(h)
+            heights.append(h)
+            carry = (carry[0][:, :h], *carry[1:])
+            cropping = can_crop(part)
+    if progress:
+        print(file=sys.stderr)
+    occ = np.asarray(jax.block_until_ready(carry[0]))
+    if occ.shape[1] < full:
+        occ = np.concatenate([occ, np.zeros((occ.shape[0], full - occ.shape[1]) + occ.shape[2:], bool)], axis=1)
+    return (occ, *carry[1:], heights)
+
+
+def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None, end_line=True, active_out=False,
+               total=None):
     """Call a chunk runner until it reports no activity or ``max_steps``; returns the final carry.
 
     ``run(state, t, last_move, edge_hit, t_stop)`` is a compiled chunk of
     :func:`settle_loop`; each call runs at most ``chunk`` more steps (and
     not past ``max_steps``).  ``on_chunk(carry)``, if given, sees the carry
     after every call (:func:`jaxca.engine.trajectory` takes its frames
-    there).  With ``progress`` the step count is printed to stderr.
+    there).  With ``progress`` the step count is printed to stderr (and
+    a line end after the last, unless not ``end_line``), out of ``total``
+    (default ``max_steps``).  With
+    ``active_out`` the carry comes back with the last ``active`` flag
+    appended.
     """
     carry = tuple(commit_like(carry, carry[0]))  # one compilation for the first and later chunks
     active = True
@@ -133,8 +232,8 @@ def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None):
         if on_chunk is not None:
             on_chunk(carry)
         if progress:
-            print(f"\r  step {int(carry[1])}/{max_steps}{'' if active else ' (settled)'}", end="",
+            print(f"\r  step {int(carry[1])}/{total or max_steps}{'' if active else ' (settled)'}", end="",
                   file=sys.stderr, flush=True)
-    if progress:
+    if progress and end_line:
         print(file=sys.stderr)
-    return tuple(carry)
+    return (*carry, active) if active_out else tuple(carry)
