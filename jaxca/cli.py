@@ -33,7 +33,8 @@ def run_main(parser, argv, job, render, interrupted=None) -> int:
     Ctrl-C a one-line message (``interrupted(args)``, if given, says what
     was kept and how to go on) and exit 130.  Compiled runners are kept in
     the persistent compilation cache (:mod:`jaxca.compile_cache`;
-    ``JAXCA_CACHE_DIR=off`` turns it off).
+    ``JAXCA_CACHE_DIR=off`` turns it off); a cache folder that cannot be
+    used is one line on stderr after a command that succeeded.
     """
     args = parser.parse_args(argv)
     compile_cache.enable()
@@ -48,6 +49,9 @@ def run_main(parser, argv, job, render, interrupted=None) -> int:
               file=sys.stderr)
         return 130
     print(json.dumps(out, indent=2) if args.json else render(args, out))
+    if compile_cache.problem:
+        print(f"note: no compilation cache ({compile_cache.problem}; {compile_cache.ENV}=off silences this)",
+              file=sys.stderr)
     return 0
 
 

@@ -1,32 +1,33 @@
 """The command lines' persistent compilation cache: a compiled runner is compiled once per machine.
 
 Every compiled chunk runner of the 3D friction rule takes about 7 s to
-compile on this project's 2-core CPU, one per ensemble size, scene and
-rule; the main job (``python -m calibrate fit``) compiles three, about
-20 s of its run.  JAX's own persistent compilation cache
-(``jax_compilation_cache_dir``) keeps every compiled executable that took
-at least ``MIN_COMPILE_S`` to compile on disk, keyed by its program, the
-jaxlib version, the device and the XLA flags, and a later process loads it
-instead of compiling again (about 1.5 s instead of 7 s for a 3D runner).
-A loaded executable is the one that was compiled: results are the same
-bit for bit.
+compile on this project's 2-core CPU, one per ensemble size, scene, rule
+and crop height; the main job (``python -m calibrate fit``) compiles six
+(three ensemble sizes, each at full height and cropped), about 45 s of its
+run.  JAX's own persistent compilation cache (``jax_compilation_cache_dir``)
+keeps every executable that took at least ``MIN_COMPILE_S`` to compile on
+disk, keyed by its program, the jaxlib version, the device and the XLA
+flags, and a later process loads it instead of compiling again (about 1.5 s
+instead of 7 s for a 3D runner).  A loaded executable is the one that was
+compiled: results are the same bit for bit.
 
 Only the command lines (:func:`jaxca.cli.run_main`) turn it on; a library
 user calls :func:`enable` or sets ``jax_compilation_cache_dir`` themselves.
 
 Where: the environment variable ``JAXCA_CACHE_DIR`` if set (``off``, ``0``
-or empty: no cache), else ``$XDG_CACHE_HOME/jaxca/xla``, else
+or empty: no cache), else a cache folder already given to JAX
+(``JAX_COMPILATION_CACHE_DIR``), else ``$XDG_CACHE_HOME/jaxca/xla``, else
 ``~/.cache/jaxca/xla``.  The folder is capped at ``MAX_BYTES`` (JAX drops
-the least recently used entries).  A folder that cannot be created or
-written costs one line on stderr and the run goes on without the cache:
-a cache never stops a job.
+the least recently used entries; that needs ``filelock``).  Nothing is
+written until the first compilation, so a refused command writes nothing.
+A folder that cannot be created or written is no error: the run goes on
+without the cache, and the command line says so in one line after it has
+finished (:data:`problem`).
 """
 from __future__ import annotations
 
 import os
 import pathlib
-import sys
-import tempfile
 
 import jax
 
@@ -42,41 +43,66 @@ MIN_COMPILE_S = 1.0
 MAX_BYTES = 1 << 30
 """Most bytes the cache folder may hold."""
 
+problem: str | None = None
+"""Why the last :func:`enable` left the cache off although it was asked for, in a few words, or ``None``."""
+
 
 def cache_dir(environ=None) -> pathlib.Path | None:
-    """The cache folder the environment asks for (module docstring), or ``None`` when it is turned off."""
+    """The cache folder the environment asks for (module docstring), or ``None`` when it is turned off.
+
+    ``ValueError`` for a path whose ``~user`` cannot be expanded.
+    """
     env = os.environ if environ is None else environ
     value = env.get(ENV)
     if value is not None:
-        return None if value.strip().lower() in OFF else pathlib.Path(value).expanduser()
-    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return pathlib.Path(base) / "jaxca" / "xla"
-
-
-def _writable(path: pathlib.Path) -> str | None:
-    """``None`` if ``path`` is (or can be made) a writable folder, else why not, in a few words."""
+        if value.strip().lower() in OFF:
+            return None
+    elif jax.config.jax_compilation_cache_dir:
+        value = jax.config.jax_compilation_cache_dir
+    else:
+        base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        return pathlib.Path(base) / "jaxca" / "xla"
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
-            pass
-    except OSError as e:
-        return e.strerror or type(e).__name__
+        return pathlib.Path(value).expanduser()
+    except RuntimeError as e:  # "~nosuchuser/x"
+        raise ValueError(str(e)) from None
+
+
+def _unwritable(path: pathlib.Path) -> str | None:
+    """Why ``path`` cannot become a writable folder, or ``None``; looks without writing anything."""
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            return "no existing parent folder"
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} is not a folder"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"{probe} is not writable"
     return None
 
 
 def enable(path=None, environ=None) -> pathlib.Path | None:
-    """Turn JAX's persistent compilation cache on at ``path`` (default :func:`cache_dir`); returns the folder used.
+    """Turn JAX's persistent compilation cache on at ``path`` (default :func:`cache_dir`); returns the folder.
 
-    Returns ``None``, and changes nothing, when the cache is turned off or
-    the folder cannot be written (then one line on stderr says so).  Call it
-    before the first compilation of the process.
+    Returns ``None``, and changes nothing, when the cache is turned off, or
+    when the folder could not be created or written (then :data:`problem`
+    says why).  Never raises and writes nothing itself: JAX creates the
+    folder at the first compilation.  Call it before the first compilation
+    of the process.
     """
-    path = cache_dir(environ) if path is None else pathlib.Path(path).expanduser()
+    global problem
+    problem = None
+    try:
+        path = cache_dir(environ) if path is None else pathlib.Path(path).expanduser()
+    except (ValueError, RuntimeError) as e:
+        problem = str(e)
+        return None
     if path is None:
         return None
-    why = _writable(path)
+    why = _unwritable(path)
     if why is not None:
-        print(f"note: no compilation cache ({path}: {why}; set {ENV}=off to silence this)", file=sys.stderr)
+        problem = f"{path}: {why}"
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)

@@ -83,6 +83,7 @@ def test_score_fit_moves_towards_the_target_and_resumes(tmp_path):
     assert np.isfinite(b.exact["width_mm"]["mean"]) and b.exact["seeds"] == 16
 
 
+@pytest.mark.slow  # a relaxed fit run three times: about 22 s (the default tier's 8-minute budget)
 def test_relaxed_fit_improves_the_exact_loss_and_resume_equals_an_uninterrupted_run(tmp_path):
     """Relaxed Jacobian, exact residual: the exact loss falls; 4 iterations + a resume to 5 = 5 in one go."""
     from calibrate.fit import relaxed_fit, score_fit

@@ -29,8 +29,9 @@ def recorded(monkeypatch):
 
 @pytest.fixture
 def heights(recorded, monkeypatch):
-    """As ``recorded``, with small lattices cropped too."""
+    """As ``recorded``, with small lattices cropped too (rungs down to 4 layers)."""
     monkeypatch.setattr(settle, "CROP_MIN_CELLS", 0)
+    monkeypatch.setattr(settle, "CROP_MIN_LAYERS", 4)
     return recorded
 
 
@@ -61,6 +62,7 @@ def test_crop_is_exact_2d(heights, scene, rule, params, stop_at_edge):
     a = simulate(scene, rule, seeds=6, seed=3, params=params, stop_at_edge=stop_at_edge)
     b = simulate(scene, rule, seeds=6, seed=3, params=params, stop_at_edge=stop_at_edge, crop=False)
     assert heights[0][0] == scene.shape[0] and len(heights[0]) > 1, heights  # it cropped
+    assert all(b == int(settle.CROP_FRACTION * a) for a, b in zip(heights[0], heights[0][1:]))  # on the ladder
     assert heights[1] == [scene.shape[0]]  # and crop=False did not
     assert_same(a, b)
 
@@ -74,10 +76,22 @@ def test_no_crop_before_the_pipe_is_gone(heights):
     assert_same(a, b)
 
 
-def test_small_lattices_are_not_cropped():
-    """Without the test's lower bound the 2D sections run every layer (a crop would not repay its compilation)."""
-    assert not settle.can_crop(TALL)
-    assert settle.can_crop(scenes.cylinder3d())
+def test_the_crop_ladder():
+    """Without the tests' lower bounds the 2D sections run every layer (a crop would not repay its compilation);
+    the 3D pipe's 14 layers have one rung, 10, and no rung after it (7 < 8 layers)."""
+    assert settle.next_rung(TALL) == 0
+    pipe = scenes.cylinder3d()
+    assert settle.next_rung(pipe) == 10 and settle.next_rung(pipe.lower(10)) == 0
+    assert settle.bits_are_prefixes()
+
+
+def test_rules_never_read_blocked_cells_above():
+    """The crop's exactness needs it: above the top layer the domain edge reads as blocked."""
+    from jaxca.engine.step import _blocked_at
+
+    with pytest.raises(ValueError, match="not above"):
+        _blocked_at(np.zeros((3, 4), bool), (1, 0))
+    assert _blocked_at(np.zeros((3, 4), bool), (-1, 0))[0].all()  # the floor
 
 
 def test_crop_must_be_a_bool():

@@ -20,11 +20,13 @@ An empty layer hands no load down and proposes no move, and the random
 bits of the lower layers are a prefix of the full lattice's (counter-based
 threefry), so a step of the lower part of the scene
 (:meth:`jaxca.scenes.Scene.lower`) is the full step bit for bit.  The runner
-therefore drops the empty top layers when the grains have sunk to at most
-``CROP_FRACTION`` of the height it runs, on lattices of at least
-``CROP_MIN_CELLS`` cells: the 3D rice pipe's 14 layers become 10 at about
-step 50 of 115.  That is one more compilation per ensemble size, which the
-command lines' compilation cache keeps (:mod:`jaxca.compile_cache`).
+therefore drops the empty top layers, on a fixed ladder: a run of ``H``
+layers drops to ``floor(CROP_FRACTION * H)`` once every grain lies below
+that, as long as the rung keeps ``CROP_MIN_LAYERS`` layers and
+``CROP_MIN_CELLS`` cells.  The 3D rice pipe's 14 layers become 10 at about
+step 50 of 115, and no rung follows (7 < 8): one more compilation per
+ensemble size, which the command lines' compilation cache keeps
+(:mod:`jaxca.compile_cache`).
 """
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.engine.devices import commit_like
-from jaxca.engine.step import State, make_step
+from jaxca.engine.step import State, make_step, site_bits, step_bits
 from jaxca.lattice import side_edge_mask
 from jaxca.rules.base import GravityRule
 from jaxca.scenes import Scene
@@ -136,21 +138,50 @@ CROP_MIN_CELLS = 16384
 friction rule), which only a large lattice's steps repay (the 3D scenes, not the 2D sections)."""
 
 CROP_FRACTION = 0.75
-"""Crop when the highest grain's layer count is at most this fraction of the layers being run."""
+"""The crop ladder: a run of ``H`` layers drops to ``floor(CROP_FRACTION * H)`` once every grain lies below that.
+Fixed rungs, whatever the grains do: one compiled runner per rung and ensemble size (14 -> 10 for the 3D pipe)."""
 
 CROP_EVERY = 16
 """Steps between two looks at the grains' height while a crop may still come."""
 
 
-def can_crop(scene: Scene) -> bool:
-    """Whether :func:`run_to_rest` may crop runs of ``scene``: large enough, and step bits that are prefixes.
+def next_rung(scene: Scene, keys=None) -> int:
+    """The layer count a run of ``scene`` may drop to next, or 0 if it may not crop (module docstring).
 
-    A lower part's random bits equal the full lattice's first layers only
-    for JAX's counter-based threefry (``jax_threefry_partitionable``, the
-    default); with any other generator runs are never cropped.
+    The rung is ``floor(CROP_FRACTION * nz)``; it must keep at least
+    ``CROP_MIN_LAYERS`` layers and ``CROP_MIN_CELLS`` cells, and the random
+    bits of ``keys``' generator (default: JAX's default) must be prefixes
+    (:func:`bits_are_prefixes`).
     """
-    prefix = bool(jax.config.jax_threefry_partitionable) and jax.config.jax_default_prng_impl == "threefry2x32"
-    return prefix and scene.shape[0] >= CROP_MIN_LAYERS and int(np.prod(scene.shape)) >= CROP_MIN_CELLS
+    rung = int(CROP_FRACTION * scene.shape[0])
+    cells = rung * int(np.prod(scene.shape[1:]))
+    return rung if rung >= CROP_MIN_LAYERS and cells >= CROP_MIN_CELLS and bits_are_prefixes(keys) else 0
+
+
+@functools.lru_cache(maxsize=None)
+def _prefix_check(impl: str, partitionable: bool) -> bool:
+    key = jax.random.key(12345, impl=impl)
+    full, low = (4, 3, 2), (2, 3, 2)
+    steps = [np.asarray(step_bits(key, jnp.int32(7), shape, 2)) for shape in (full, low)]
+    sites = [np.asarray(site_bits(key, shape)) for shape in (full, low)]
+    return bool(np.array_equal(steps[0][:, :2], steps[1]) and np.array_equal(sites[0][:2], sites[1]))
+
+
+def bits_are_prefixes(keys=None) -> bool:
+    """Whether the lower layers' step and site bits equal the first layers of the full lattice's.
+
+    True for JAX's counter-based threefry (``jax_threefry_partitionable``,
+    the default), which is what makes a cropped step exact; checked once
+    per generator (that of typed ``keys``, else JAX's default) on a small
+    lattice with the engine's own :func:`jaxca.engine.step.step_bits` and
+    ``site_bits``, so that a generator, or a JAX, that draws bits otherwise
+    never crops.
+    """
+    try:
+        impl = str(jax.random.key_impl(keys)) if keys is not None else jax.config.jax_default_prng_impl
+    except (TypeError, ValueError):  # raw uint32 keys: the default generator's
+        impl = jax.config.jax_default_prng_impl
+    return _prefix_check(impl, bool(jax.config.jax_threefry_partitionable))
 
 
 def _height(occ) -> int:
@@ -165,7 +196,7 @@ def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params
 
     The dense runner of ``scene`` in calls of ``chunk`` steps (module
     docstring), dropping the empty top layers as the grains sink when
-    ``crop`` and :func:`can_crop` allow (then it looks every
+    ``crop`` and :func:`next_rung` allow (then it looks every
     ``CROP_EVERY`` steps).  ``occ`` bool ``(B, *scene.shape)`` and
     ``keys``, ``params`` ``(B,)`` placed on the devices; the returned
     ``occ`` has the full height again.  ``heights`` lists the layer counts
@@ -173,7 +204,7 @@ def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params
     bit (``tests/test_crop.py``).
     """
     full = scene.shape[0]
-    cropping = crop and can_crop(scene)
+    cropping = crop and next_rung(scene, keys) > 0
     done_fn = scene.schedule_done()
     heights = [full]
     part = scene
@@ -194,13 +225,12 @@ def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params
             break
         geometry_final = done_fn is None or bool(np.all(np.asarray(
             jax.vmap(done_fn, in_axes=(None, 0))(jnp.int32(t), params))))
-        h = _height(carry[0])
-        if geometry_final and h <= CROP_FRACTION * part.shape[0]:
-            h = max(h, 1)
-            part = scene.lower(h)
-            heights.append(h)
-            carry = (carry[0][:, :h], *carry[1:])
-            cropping = can_crop(part)
+        rung = next_rung(part, keys)
+        if geometry_final and _height(carry[0]) <= rung:
+            part = scene.lower(rung)
+            heights.append(rung)
+            carry = (carry[0][:, :rung], *carry[1:])
+            cropping = next_rung(part, keys) > 0
     if progress:
         print(file=sys.stderr)
     occ = np.asarray(jax.block_until_ready(carry[0]))

@@ -155,6 +155,20 @@ def commit(occ, movers, moves):
     return (occ & ~leaving) | arriving
 
 
+def _blocked_at(blocked, offset):
+    """``Context.blocked_at``: blocked cells at ``offset``, the domain's outside blocked; never above a cell.
+
+    A rule reads the cells level with or below a grain, never above it:
+    above the top layer the domain's edge reads as blocked, so an upward
+    read would tell a lattice cropped to its occupied layers
+    (:func:`jaxca.engine.settle.run_to_rest`) from the full one, where the
+    cell above is empty.  Raised when a rule is traced.
+    """
+    if offset[0] > 0:
+        raise ValueError(f"rules read blocked cells level with or below a grain, not above it (offset {offset})")
+    return neighbour(blocked, offset, True)
+
+
 def check_shape(scene: Scene, rule: GravityRule):
     """``ValueError`` unless ``rule`` and ``scene`` have the same lattice dimension."""
     if scene.ndim != rule.ndim:
@@ -191,8 +205,8 @@ def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
         blocked = occ if solid is None else occ | solid
         extra = None if extra_spec is None else bit_field(bits, extra_spec)
         site = site_bits(key, occ.shape) if rule.site_bits else None
-        ctx = Context(occ, solid, lambda o: neighbour(blocked, o, True), bit_field(bits, coin_spec), params, glued,
-                      extra, site, t)
+        ctx = Context(occ, solid, functools.partial(_blocked_at, blocked), bit_field(bits, coin_spec), params,
+                      glued, extra, site, t)
         # The proposals and the accepted moves are stored once each (materialise), not recomputed by every
         # fusion that reads them: docs/performance.md.
         choice, aux = materialise(rule.propose(ctx), t)
