@@ -204,33 +204,24 @@ def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params
     bit (``tests/test_crop.py``).
     """
     full = scene.shape[0]
-    cropping = crop and next_rung(scene, keys) > 0
     done_fn = scene.schedule_done()
     heights = [full]
-    part = scene
-
-    def runner(part):
-        run = dense_runner(part, rule, stop_at_edge)
-        return lambda occ, t, last_move, edge_hit, stop: run(occ, keys, params, t, last_move, edge_hit, stop)
-
-    carry = (occ, *start_carry(occ.shape[0]))
-    while True:
-        step = min(chunk, CROP_EVERY) if cropping else chunk
-        stop = int(max_steps) if not cropping else min(int(max_steps), int(carry[1]) + step)
-        carry = run_chunks(runner(part), carry, stop, step, progress, end_line=False, active_out=True,
-                           total=max_steps)
-        *carry, active = carry
-        t = int(carry[1])
-        if not active or t >= max_steps or not cropping:
-            break
-        geometry_final = done_fn is None or bool(np.all(np.asarray(
-            jax.vmap(done_fn, in_axes=(None, 0))(jnp.int32(t), params))))
-        rung = next_rung(part, keys)
-        if geometry_final and _height(carry[0]) <= rung:
+    part, rung = scene, next_rung(scene, keys) if crop else 0
+    run = dense_runner(scene, rule, stop_at_edge)
+    carry = tuple(commit_like((occ, *start_carry(occ.shape[0])), occ))  # one compilation for every call
+    active = True
+    while active and int(carry[1]) < max_steps:
+        stop = min(int(carry[1]) + (min(chunk, CROP_EVERY) if rung else chunk), int(max_steps))
+        *carry, active = run(carry[0], keys, params, *carry[1:], jnp.int32(stop))
+        active = bool(active)
+        if progress:
+            _show_progress(carry, max_steps, active)
+        if rung and active and _height(carry[0]) <= rung and (done_fn is None or bool(np.all(np.asarray(
+                jax.vmap(done_fn, in_axes=(None, 0))(carry[1], params))))):
             part = scene.lower(rung)
             heights.append(rung)
-            carry = (carry[0][:, :rung], *carry[1:])
-            cropping = next_rung(part, keys) > 0
+            carry[0] = carry[0][:, :rung]
+            run, rung = dense_runner(part, rule, stop_at_edge), next_rung(part, keys)
     if progress:
         print(file=sys.stderr)
     occ = np.asarray(jax.block_until_ready(carry[0]))
@@ -239,19 +230,18 @@ def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params
     return (occ, *carry[1:], heights)
 
 
-def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None, end_line=True, active_out=False,
-               total=None):
+def _show_progress(carry, max_steps, active):
+    print(f"\r  step {int(carry[1])}/{max_steps}{'' if active else ' (settled)'}", end="", file=sys.stderr, flush=True)
+
+
+def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None):
     """Call a chunk runner until it reports no activity or ``max_steps``; returns the final carry.
 
     ``run(state, t, last_move, edge_hit, t_stop)`` is a compiled chunk of
     :func:`settle_loop`; each call runs at most ``chunk`` more steps (and
     not past ``max_steps``).  ``on_chunk(carry)``, if given, sees the carry
     after every call (:func:`jaxca.engine.trajectory` takes its frames
-    there).  With ``progress`` the step count is printed to stderr (and
-    a line end after the last, unless not ``end_line``), out of ``total``
-    (default ``max_steps``).  With
-    ``active_out`` the carry comes back with the last ``active`` flag
-    appended.
+    there).  With ``progress`` the step count is printed to stderr.
     """
     carry = tuple(commit_like(carry, carry[0]))  # one compilation for the first and later chunks
     active = True
@@ -262,8 +252,7 @@ def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None, end_
         if on_chunk is not None:
             on_chunk(carry)
         if progress:
-            print(f"\r  step {int(carry[1])}/{total or max_steps}{'' if active else ' (settled)'}", end="",
-                  file=sys.stderr, flush=True)
-    if progress and end_line:
+            _show_progress(carry, max_steps, active)
+    if progress:
         print(file=sys.stderr)
-    return (*carry, active) if active_out else tuple(carry)
+    return tuple(carry)
