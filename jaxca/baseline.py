@@ -317,7 +317,7 @@ def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
 
 
 def _run_claims(cand, train, free):
-    """One row of B members moving towards +x (see :func:`jaxca.rules.friction._run_claims`)."""
+    """One row of B members moving towards +x (:func:`jaxca.rules.friction._carry_stacks`'s runs and claims)."""
     b, nx = cand.shape
     idx = np.broadcast_to(np.arange(nx), (b, nx))
     member = cand | train

@@ -103,7 +103,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxca.lattice import neighbour, scan_x
+from jaxca.lattice import grouped, neighbour, scan_x
 
 PUSH_K = 1.0
 """Geometry constant k = tan(alpha) of the half-grain contact: 45 degrees, the
@@ -191,8 +191,28 @@ def _shift_x(a, d, fill):
 
 
 # ---------------------------------------------------------------- step thrust
+def _terraces(grain_below, blocked_below, reverse):
+    """Along the last axis: the length of the run of grains below that starts at x, and whether it drops.
+
+    Walking towards -x (``reverse``, the run from x towards +x) or +x (from
+    x towards -x): ``length`` counts the grains of the row below from x on
+    (0 where the cell below x holds none), and ``drop`` says the run ends at
+    a vacant cell below, not at a solid or at the domain's edge.  One
+    sequential walk (int32 and bool, exact).
+    """
+    def walk(c, x):
+        n, d = c
+        g, v = x
+        n = jnp.where(g, n + 1, 0)
+        d = jnp.where(g, d, v)
+        return (n, d), (n, d)
+
+    init = (jnp.zeros(grain_below.shape[:-1], jnp.int32), jnp.zeros(grain_below.shape[:-1], bool))
+    return scan_x(walk, init, (grain_below, ~blocked_below), reverse=reverse)
+
+
 def _step_slope(blocked_row, grain_below, blocked_below):
-    """tan(beta) of the step each grain of a row stands on, signed (+ is +x); rows ``(nx,)``.
+    """tan(beta) of the step each grain of a row stands on, signed (+ is +x); rows ``(..., nx)``.
 
     A grain whose side cell towards +x is vacant, while the cells below
     from its DR on are a terrace of ``m >= 1`` grains that ends at a vacant
@@ -202,16 +222,10 @@ def _step_slope(blocked_row, grain_below, blocked_below):
     domain edge is no step down (no slope).  Mirror for -x; a grain open on
     both sides gets the difference.
     """
-    nx = blocked_row.shape[-1]
-    idx = jnp.arange(nx)
-    vacant_below = jnp.concatenate([~blocked_below, jnp.zeros((1,), bool)])  # index nx: the edge
-    # First non-grain cell of the row below at or right of x (nx past the edge), and the run length.
-    nf_r = jax.lax.cummin(jnp.where(grain_below, nx, idx), axis=0, reverse=True)
-    drop_r = vacant_below[nf_r]
-    nf_l = jax.lax.cummax(jnp.where(grain_below, -1, idx), axis=0)
-    drop_l = jnp.concatenate([jnp.zeros((1,), bool), ~blocked_below])[nf_l + 1]  # index -1: the edge
-    m_r = _shift_x(jnp.where(drop_r, nf_r - idx, 0), 1, 0)
-    m_l = _shift_x(jnp.where(drop_l, idx - nf_l, 0), -1, 0)
+    n_r, drop_r = _terraces(grain_below, blocked_below, reverse=True)
+    n_l, drop_l = _terraces(grain_below, blocked_below, reverse=False)
+    m_r = _shift_x(jnp.where(drop_r, n_r, 0), 1, 0)
+    m_l = _shift_x(jnp.where(drop_l, n_l, 0), -1, 0)
     open_r = ~_shift_x(blocked_row, 1, True)
     open_l = ~_shift_x(blocked_row, -1, True)
     t_r = jnp.where(open_r & (m_r > 0), 1.0 / jnp.maximum(m_r, 1), 0.0)
@@ -222,17 +236,15 @@ def _step_slope(blocked_row, grain_below, blocked_below):
 def step_slopes(blocked, grain_below, blocked_below):
     """Signed step slopes tan(beta) along every horizontal axis: ``(A, nz, *horizontal)`` float.
 
-    :func:`_step_slope` on every line of every layer; inputs bool
-    ``(nz, *horizontal)``: the blocked cells, the grains (or glued cells)
-    below each cell and the blocked cells below each cell.
+    :func:`_step_slope` on every line of every layer (the lines of every
+    axis at once where their shapes agree); inputs bool ``(nz,
+    *horizontal)``: the blocked cells, the grains (or glued cells) below
+    each cell and the blocked cells below each cell.
     """
-    out = []
-    for axis in range(1, blocked.ndim):
-        lines = [jnp.moveaxis(a, axis, -1) for a in (blocked, grain_below, blocked_below)]
-        shape = lines[0].shape
-        slope = jax.vmap(_step_slope)(*(a.reshape(-1, shape[-1]) for a in lines))
-        out.append(jnp.moveaxis(slope.reshape(shape), -1, axis))
-    return jnp.stack(out)
+    axes = range(1, blocked.ndim)
+    lines = [[jnp.moveaxis(a, axis, -1) for axis in axes] for a in (blocked, grain_below, blocked_below)]
+    slopes = grouped(_step_slope, *lines)
+    return jnp.stack([jnp.moveaxis(sl, -1, axis) for sl, axis in zip(slopes, axes)])
 
 
 # ---------------------------------------------------------------- the pass

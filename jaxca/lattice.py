@@ -101,3 +101,23 @@ def scan_x(fn, init, xs, reverse=False):
     xs = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), xs)
     _, ys = jax.lax.scan(fn, init, xs, reverse=reverse)
     return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), ys)
+
+
+def grouped(fn, *lists):
+    """``[fn(*args_j) for j]``, with the problems whose arrays share a shape stacked into one call.
+
+    ``lists``: one list per argument of ``fn``, one array per problem (for
+    example one line view per direction); ``fn`` maps arrays to one array
+    and treats leading axes as batch axes.  Problems are grouped by the
+    shape of their first argument, so a walk along the lines of every
+    direction of a square layer runs once, not once per direction.
+    """
+    groups = {}
+    for j, a in enumerate(lists[0]):
+        groups.setdefault(a.shape, []).append(j)
+    out = [None] * len(lists[0])
+    for js in groups.values():
+        res = fn(*(jnp.stack([arg[j] for j in js]) for arg in lists))
+        for i, j in enumerate(js):
+            out[j] = res[i]
+    return out

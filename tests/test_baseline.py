@@ -127,6 +127,23 @@ def test_numpy_friction3d_step_with_solid_walls_equals_jax():
     assert counts["slid"] > 60 and counts["wall"] > 100  # 122 slid, 179 grain-steps held by walls when written
 
 
+@pytest.mark.slow
+def test_numpy_friction3d_step_on_a_non_square_floor_equals_jax():
+    """A block on a 9 x 13 floor, every step until settled: the x and y lines differ in length, so the line
+    walks run once per axis instead of stacked (``jaxca.lattice.grouped``); the counts keep it from passing
+    vacuously."""
+    shape = (7, 9, 13)
+    occ = np.zeros(shape, bool)
+    occ[:6, 2:7, 3:10] = True
+    scene = scenes.Scene("block3d-oblong", occ, np.zeros(shape, bool))
+    mus = {"mu_grain": [0.05, 0.2, 0.4, 0.9, 0.3, 0.5, 0.3, 1.2],
+           "mu_floor": [0.02, 0.3, 0.1, 0.43, 0.3, 0.2, 0.05, 0.6], "mu_wall": [0.43] * 8}
+    counts = _friction3d_runs(scene, mus, seed=3, steps=200, until_settled=True)
+    assert "settled_at" in counts
+    # When written: 642 grains slid, 14 of them carried, 191 in an x- and a y-train; settled at step 18.
+    assert counts["slid"] > 300 and counts["carried"] > 5 and counts["cross"] > 90
+
+
 def test_numpy_friction3d_run_stops_when_settled(rng):
     from jaxca.rules import FRICTION3D
 

@@ -77,7 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.forces import PUSH_K, directions, force_pass, offset
-from jaxca.lattice import neighbour, scan_x
+from jaxca.lattice import grouped, neighbour, scan_x
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.base import GravityRule, materialise
 from jaxca.rules.moore import MOORE
@@ -460,31 +460,39 @@ class FrictionRule(GravityRule):
         return out
 
 
-def _run_claims(cand, train, free):
-    """Runs moving towards +last axis, batched over leading axes: ``(ok, claim, end)``.
+def _shift_in(a):
+    """``b[x] = a[x - 1]`` along the last axis, ``False`` at ``x = 0``."""
+    return jnp.concatenate([jnp.zeros(a.shape[:-1] + (1,), a.dtype), a[..., :-1]], axis=-1)
 
-    ``cand``: grains that would be carried by +1; ``train``: grains that
-    already slide by +1 (accepted trains, head last); ``free``: cells no
-    grain enters otherwise.  A maximal run of ``cand | train`` moves when
-    the cell just past it (``end``, ``n`` past the domain) is free or its
-    train head's own target: ``ok`` per cell; ``claim`` marks the free
-    cells that a run holding candidates moves into.
+
+def _run_has(cand, member):
+    """Per cell, along the last axis: it is a ``member`` and its run of ``member`` cells, up to it, holds a ``cand``.
+
+    One forward walk over the line (bool, exact; it replaced a running sum
+    and a running max).
     """
-    n = cand.shape[-1]
-    idx = jnp.arange(n)
-    member = cand | train
-    end = jax.lax.cummin(jnp.where(member, n, idx), axis=member.ndim - 1, reverse=True)
-    pad = jnp.zeros(member.shape[:-1] + (1,), bool)
-    head_target = jnp.concatenate([pad, train[..., :-1]], axis=-1)
-    end_ok = jnp.concatenate([free | head_target, pad], axis=-1)
-    ok = member & jnp.take_along_axis(end_ok, end, axis=-1)
-    # Does the run up to x hold a candidate?  Count candidates since the last non-member cell.
-    cs = jnp.cumsum(cand.astype(jnp.int32), axis=-1)
-    last_non = jax.lax.cummax(jnp.where(member, -1, idx), axis=member.ndim - 1)
-    before = jnp.where(last_non >= 0, jnp.take_along_axis(cs, jnp.maximum(last_non, 0), axis=-1), 0)
-    has = member & (cs - before > 0)
-    claim = free & jnp.concatenate([pad, has[..., :-1]], axis=-1)
-    return ok, claim, end
+    def walk(acc, x):
+        m, c = x
+        acc = m & (acc | c)
+        return acc, acc
+
+    return scan_x(walk, jnp.zeros_like(member[..., 0]), (member, cand))
+
+
+def _at_run_end(member, value):
+    """Per cell, along the last axis: ``value`` at the first non-``member`` cell after it.
+
+    For a cell of a run of ``member`` cells that is the cell just past the
+    run; ``False`` where no such cell is left on the line (the run reaches
+    the domain's edge).  One backward walk that hands the value back along
+    the run (bool, exact; it replaced a ``lax.cummin``, which XLA's CPU
+    backend lowers to a slower blocked reduce-window, and a gather).
+    """
+    def walk(nxt, x):
+        m, v = x
+        return jnp.where(m, nxt, v), nxt
+
+    return scan_x(walk, jnp.zeros_like(member[..., 0]), (member, value), reverse=True)
 
 
 def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
@@ -527,14 +535,21 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
         o, bz, fr, trains, cmu = x
         # cmu: the candidate's own contact mu, grain on grain (mu_grain, times its site's disorder factor).
         cands = [o & b & ~bz & (cmu >= m) for b, m in zip(belows, mus)]
-        runs = [_run_claims(view(c, j), view(t, j), view(fr, j)) for j, (c, t) in enumerate(zip(cands, trains))]
-        claims = functools.reduce(jnp.add, [unview(r[1], j).astype(jnp.int32) for j, r in enumerate(runs)])
+        # In each direction's view (moving towards +last axis): the runs of carried or sliding grains.
+        c_v = [view(c, j) for j, c in enumerate(cands)]
+        t_v = [view(t, j) for j, t in enumerate(trains)]
+        f_v = [view(fr, j) for j in range(len(dirs))]
+        runs = [c | t for c, t in zip(c_v, t_v)]
+        # A free cell just past a run that holds a candidate is claimed; one claimed from two or more
+        # directions goes to none.
+        has = grouped(_run_has, c_v, runs)
+        claims = functools.reduce(jnp.add, [unview(f & _shift_in(h), j).astype(jnp.int32)
+                                            for j, (f, h) in enumerate(zip(f_v, has))])
         clash = claims > 1
-        moving = []
-        for j, ((ok, _, end), c, t) in enumerate(zip(runs, cands, trains)):
-            cl = view(clash, j)
-            cl = jnp.concatenate([cl, jnp.zeros(cl.shape[:-1] + (1,), bool)], axis=-1)
-            moving.append(t | (c & unview(ok & ~jnp.take_along_axis(cl, end, axis=-1), j)))
+        # A run moves when the cell past it is (free or its own train head's target) and claimed only once.
+        end_ok = [(f | _shift_in(t)) & ~view(clash, j) for j, (f, t) in enumerate(zip(f_v, t_v))]
+        ok = grouped(_at_run_end, runs, end_ok)
+        moving = [t | (c & unview(r & k, j)) for j, (c, t, r, k) in enumerate(zip(cands, trains, runs, ok))]
         # The body's contact mu rides up the stack; a train cell starts its own.
         new_mus = [jnp.where(t, cmu, m) for t, m in zip(trains, mus)]
         return (moving, new_mus), jnp.stack(moving)

@@ -1,0 +1,83 @@
+"""The line walks that replaced running min / max / sum ops: each against a plain loop over random lines."""
+import numpy as np
+
+import jax.numpy as jnp
+
+from jaxca.forces import _step_slope, _terraces
+from jaxca.lattice import grouped
+from jaxca.rules.friction import _at_run_end, _run_has, _shift_in
+
+RNG = np.random.default_rng(7)
+LINES = RNG.random((3, 5, 13)) < 0.6  # (batch..., line) bool, runs of every length and at both edges
+OTHER = RNG.random((3, 5, 13)) < 0.4
+
+
+def _each_line(a):
+    return a.reshape(-1, a.shape[-1])
+
+
+def test_run_has_is_a_candidate_in_the_run_so_far():
+    got = np.asarray(_run_has(jnp.asarray(OTHER), jnp.asarray(LINES)))
+    for g, m, c in zip(_each_line(got), _each_line(LINES), _each_line(OTHER)):
+        want, seen = [], False
+        for x in range(m.size):
+            seen = bool(m[x]) and (seen or bool(c[x]))
+            want.append(seen)
+        np.testing.assert_array_equal(g, want)
+
+
+def test_at_run_end_reads_the_first_non_member_after_each_cell():
+    got = np.asarray(_at_run_end(jnp.asarray(LINES), jnp.asarray(OTHER)))
+    for g, m, v in zip(_each_line(got), _each_line(LINES), _each_line(OTHER)):
+        n = m.size
+        want = []
+        for x in range(n):
+            after = [k for k in range(x + 1, n) if not m[k]]
+            want.append(bool(v[after[0]]) if after else False)
+        np.testing.assert_array_equal(g, want)
+
+
+def test_shift_in():
+    got = np.asarray(_shift_in(jnp.asarray(LINES)))
+    np.testing.assert_array_equal(got[..., 1:], LINES[..., :-1])
+    assert not got[..., 0].any()
+
+
+def test_terraces_count_the_grains_below_and_where_they_end():
+    blocked = LINES | OTHER  # a grain below is blocked, as in the force pass
+    for reverse in (True, False):
+        n, drop = (np.asarray(a) for a in _terraces(jnp.asarray(LINES), jnp.asarray(blocked), reverse=reverse))
+        for nn, dd, g, b in zip(_each_line(n), _each_line(drop), _each_line(LINES), _each_line(blocked)):
+            size = g.size
+            for x in range(size):
+                step = 1 if reverse else -1  # the run from x towards +x (reverse walk) or towards -x
+                k = x
+                while 0 <= k < size and g[k]:
+                    k += step
+                assert nn[x] == abs(k - x)
+                assert dd[x] == (0 <= k < size and not b[k])
+
+
+def test_step_slope_matches_the_numpy_oracle():
+    from jaxca.baseline import _step_slope as oracle
+
+    blocked_row, grain_below = RNG.random((2, 40, 17)) < 0.5
+    blocked_below = grain_below | (RNG.random((40, 17)) < 0.3)
+    got = np.asarray(_step_slope(jnp.asarray(blocked_row), jnp.asarray(grain_below), jnp.asarray(blocked_below)))
+    np.testing.assert_array_equal(got, oracle(blocked_row, grain_below, blocked_below))
+    assert np.any(got > 0) and np.any(got < 0)
+
+
+def test_grouped_stacks_equal_shapes_and_keeps_the_order():
+    calls = []
+
+    def fn(a, b):
+        calls.append(a.shape)
+        return a + 10 * b
+
+    a = [jnp.ones((2, 3)), jnp.zeros((3, 2)), 2 * jnp.ones((2, 3))]
+    b = [jnp.zeros((2, 3)), jnp.ones((3, 2)), jnp.ones((2, 3))]
+    out = grouped(fn, a, b)
+    assert sorted(calls) == [(1, 3, 2), (2, 2, 3)]  # one call per shape
+    for o, x, y in zip(out, a, b):
+        np.testing.assert_array_equal(o, x + 10 * y)
