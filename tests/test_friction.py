@@ -142,7 +142,7 @@ def test_crest_is_monotone_in_mu(name, values, fixed):
 
 
 def test_changing_mu_does_not_recompile():
-    sc = scenes.cylinder(9, 6, margin=10)
+    sc = scenes.cylinder(9, 6, margin=13)  # a scene no other test runs: its runner starts with no compilation
     run = engine.dense_runner(sc, FRICTION)
     simulate(sc, FRICTION, seeds=2, params=MEASURED)
     n = run._cache_size()
