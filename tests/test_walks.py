@@ -3,9 +3,9 @@ import numpy as np
 
 import jax.numpy as jnp
 
-from jaxca.forces import _step_slope, _terraces
+from jaxca.forces import _shift_x, _step_slope, _terraces
 from jaxca.lattice import grouped
-from jaxca.rules.friction import _at_run_end, _run_has, _shift_in
+from jaxca.rules.friction import _at_run_end, _run_has
 
 RNG = np.random.default_rng(7)
 LINES = RNG.random((3, 5, 13)) < 0.6  # (batch..., line) bool, runs of every length and at both edges
@@ -37,8 +37,8 @@ def test_at_run_end_reads_the_first_non_member_after_each_cell():
         np.testing.assert_array_equal(g, want)
 
 
-def test_shift_in():
-    got = np.asarray(_shift_in(jnp.asarray(LINES)))
+def test_shift_by_one_towards_plus_x():  # the carried stacks' "the cell before", with no cell before x = 0
+    got = np.asarray(_shift_x(jnp.asarray(LINES), -1, False))
     np.testing.assert_array_equal(got[..., 1:], LINES[..., :-1])
     assert not got[..., 0].any()
 

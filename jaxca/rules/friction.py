@@ -76,7 +76,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, directions, force_pass, offset
+from jaxca.forces import PUSH_K, _shift_x, directions, force_pass, offset
 from jaxca.lattice import grouped, neighbour, scan_x
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.base import GravityRule, materialise
@@ -460,11 +460,6 @@ class FrictionRule(GravityRule):
         return out
 
 
-def _shift_in(a):
-    """``b[x] = a[x - 1]`` along the last axis, ``False`` at ``x = 0``."""
-    return jnp.concatenate([jnp.zeros(a.shape[:-1] + (1,), a.dtype), a[..., :-1]], axis=-1)
-
-
 def _run_has(cand, member):
     """Per cell, along the last axis: it is a ``member`` and its run of ``member`` cells, up to it, holds a ``cand``.
 
@@ -543,11 +538,11 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
         # A free cell just past a run that holds a candidate is claimed; one claimed from two or more
         # directions goes to none.
         has = grouped(_run_has, c_v, runs)
-        claims = functools.reduce(jnp.add, [unview(f & _shift_in(h), j).astype(jnp.int32)
+        claims = functools.reduce(jnp.add, [unview(f & _shift_x(h, -1, False), j).astype(jnp.int32)
                                             for j, (f, h) in enumerate(zip(f_v, has))])
         clash = claims > 1
         # A run moves when the cell past it is (free or its own train head's target) and claimed only once.
-        end_ok = [(f | _shift_in(t)) & ~view(clash, j) for j, (f, t) in enumerate(zip(f_v, t_v))]
+        end_ok = [(f | _shift_x(t, -1, False)) & ~view(clash, j) for j, (f, t) in enumerate(zip(f_v, t_v))]
         ok = grouped(_at_run_end, runs, end_ok)
         moving = [t | (c & unview(r & k, j)) for j, (c, t, r, k) in enumerate(zip(cands, trains, runs, ok))]
         # The body's contact mu rides up the stack; a train cell starts its own.
@@ -566,17 +561,11 @@ def _no_squeezed(in_train, end, squeezed):
 
     A train is a maximal run of ``in_train`` along the line: it is a chain's
     end part, and the cell past its head (``end``) is vacant, so no two
-    trains touch.  One forward walk ORs ``squeezed`` over each run so far;
-    its value at the head covers the whole train.  (Every caller ANDs the
-    result with ``in_train``.)
+    trains touch.  One forward walk ORs ``squeezed`` over each run so far
+    (:func:`_run_has`); its value at the head covers the whole train.
+    (Every caller ANDs the result with ``in_train``.)
     """
-    def walk(acc, x):
-        t, s = x
-        acc = t & (acc | s)
-        return acc, acc
-
-    seen = scan_x(walk, jnp.zeros_like(in_train[..., 0]), (in_train, squeezed))
-    return ~jnp.take_along_axis(seen, end, axis=-1)
+    return ~jnp.take_along_axis(_run_has(squeezed, in_train), end, axis=-1)
 
 
 FRICTION = FrictionRule.build("friction", MOORE)
