@@ -305,7 +305,8 @@ def test_memory_model_chunks_instead_of_refusing():
         check_fits(shape, FRICTION3D, members, budget=budget, chunked=False)
 
 
-@pytest.mark.parametrize("rule", [MOORE, FRICTION], ids=["moore", "friction"])
+# friction: 22 s, in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("rule", [MOORE, pytest.param(FRICTION, marks=pytest.mark.slow)], ids=["moore", "friction"])
 def test_chunked_ensemble_is_the_one_big_run(rule, monkeypatch):
     """An ensemble too big for the memory at once runs in chunks, with every member's result bit for bit."""
     from jaxca.engine import memory

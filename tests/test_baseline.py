@@ -9,7 +9,9 @@ from jaxca import baseline, engine, scenes
 from jaxca.rules import FRICTION
 
 
-@pytest.mark.parametrize("scene", [small_scene(), scenes.hourglass()], ids=["cylinder", "hourglass"])
+# the hourglass: 26 s, in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("scene", [small_scene(), pytest.param(scenes.hourglass(), marks=pytest.mark.slow)],
+                         ids=["cylinder", "hourglass"])
 def test_numpy_friction_step_equals_jax_bit_for_bit(scene):
     """From the engine's own random planes, every step of a 32-member sweep over mu."""
     b = 32
@@ -115,6 +117,7 @@ def test_numpy_friction3d_step_equals_jax_bit_for_bit():
     assert counts["slid"] > 600 and counts["carried"] > 20 and counts["cross"] > 250
 
 
+@pytest.mark.slow  # 19 s (the default tier's budget); the open 3D oracle test stays
 def test_numpy_friction3d_step_with_solid_walls_equals_jax():
     """Random 3D piles among solid cells, the wall term on (mu_wall), 8 members, the first steps."""
     rng = np.random.default_rng(7)

@@ -47,6 +47,7 @@ def test_gradient_check_refuses_bad_settings():
                            **{"batch": 4, "max_seeds": 4, **kw})
 
 
+@pytest.mark.slow  # 15 s (the default tier's budget)
 def test_landscape_grid_and_plateau():
     g = landscape.crest_grid(points=3, seeds=2, scene=SMALL)
     assert np.asarray(g["width_mm"]).shape == (3, 3)

@@ -83,7 +83,7 @@ def test_score_fit_moves_towards_the_target_and_resumes(tmp_path):
     assert np.isfinite(b.exact["width_mm"]["mean"]) and b.exact["seeds"] == 16
 
 
-@pytest.mark.slow  # a relaxed fit run three times: about 22 s (the default tier's 8-minute budget)
+@pytest.mark.slow  # a relaxed fit run three times: about 22 s (the default tier's budget)
 def test_relaxed_fit_improves_the_exact_loss_and_resume_equals_an_uninterrupted_run(tmp_path):
     """Relaxed Jacobian, exact residual: the exact loss falls; 4 iterations + a resume to 5 = 5 in one go."""
     from calibrate.fit import relaxed_fit, score_fit
@@ -112,6 +112,7 @@ def test_relaxed_fit_improves_the_exact_loss_and_resume_equals_an_uninterrupted_
         relaxed_fit(target, start={"mu_floor": 5.0}, iters=1, **kw)
 
 
+@pytest.mark.slow  # 26 s (the default tier's budget)
 def test_cma_baseline_explores_and_beats_its_start():
     from calibrate.fit import cma_fit
     from calibrate.loss import loss

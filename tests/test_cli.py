@@ -56,11 +56,28 @@ def test_progress_on_stderr(capsys):
     ["--rule", "friction", "--scene", "tilt", "--lift-speed", "1"],
     ["--rule", "friction", "--mu-floor", "1e39"],
 ])
-def test_bad_input_one_line_no_traceback(argv):
-    p = subprocess.run([sys.executable, "-m", "jaxca", "simulate", "--quiet", *argv],
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2
-    assert "Traceback" not in p.stderr
+def test_bad_input_one_line_no_traceback(argv, capsys):
+    assert _exit_code(["simulate", "--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and "error" in err
+
+
+def _exit_code(argv):
+    """``main(argv)``'s exit status, in this process (argparse's refusals exit with 2)."""
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+@pytest.mark.parametrize("argv", [["simulate", "--seeds", "0"], ["simulate", "--lift-speed", "nan"],
+                                  ["sweep", "--param", "mu_floor=-1:2:3"]])
+def test_bad_input_through_the_entry_point(argv):
+    """The tests above call main in this process; these run ``python -m jaxca`` itself (an option's refusal by
+    argparse, and two refused values)."""
+    p = subprocess.run([sys.executable, "-m", "jaxca", *argv, "--quiet"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "error" in p.stderr
 
 
@@ -88,10 +105,10 @@ def test_sweep_cli(capsys, tmp_path):
     ["sweep", "--param", "mu_floor=-1:2:3"],
     ["sweep", "--param", "mu_wall=0.1:1:3"],
 ])
-def test_bad_friction_input_one_line(argv):
-    p = subprocess.run([sys.executable, "-m", "jaxca", *argv, "--quiet"], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2 and "Traceback" not in p.stderr
-    assert len(p.stderr.strip().splitlines()) == 1
+def test_bad_friction_input_one_line(argv, capsys):
+    assert _exit_code([*argv, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 def test_simulate_packed_backend(capsys):
@@ -112,6 +129,7 @@ def test_animation_written_and_ends_where_member_0_ends(tmp_path, capsys):
         assert im.n_frames == out["animation"]["frames"]
 
 
+@pytest.mark.slow  # 19 s (the default tier's budget)
 def test_trajectory_is_member_0_of_the_ensemble():
     import numpy as np
 
@@ -125,6 +143,7 @@ def test_trajectory_is_member_0_of_the_ensemble():
     assert all(f.sum() == sc.n_grains for f in frames)
 
 
+@pytest.mark.slow  # 20 s (the default tier's budget)
 def test_simulate_friction_on_the_3d_pipe(capsys):
     out = run_json(capsys, "--scene", "cylinder3d", "--rule", "friction", "--seeds", "1", "--max-steps", "3")
     assert out["rule"] == "friction3d" and out["shape_cells"] == [14, 55, 55] and out["mass_conserved"]

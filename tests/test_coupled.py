@@ -49,6 +49,7 @@ def estimate():
     return coupled_gradient(SCENE, POINT, seeds=SEEDS, steps=STEPS, names=NAMES)
 
 
+@pytest.mark.slow  # the estimator fixture compiles for about 40 s (the default tier's budget)
 def test_without_a_flip_the_rule_is_the_stochastic_rule_bit_for_bit(estimate):
     theta, keys = _theta(POINT), ensemble_keys(0, SEEDS)
     slots = (2,) + SCENE.shape
@@ -62,6 +63,7 @@ def test_without_a_flip_the_rule_is_the_stochastic_rule_bit_for_bit(estimate):
     assert min(estimate["weight"].values()) > 0  # decisions with alternatives were live
 
 
+@pytest.mark.slow  # 33 s (the default tier's budget)
 def test_a_flip_inverts_exactly_one_decision():
     theta, keys = _theta(POINT), ensemble_keys(0, SEEDS)
     runs = _runs(SCENE, STEPS, NAMES)
@@ -92,6 +94,7 @@ def _crn_difference(name, h, seeds=SEEDS, seed=1):
     return d.mean(), d.std(ddof=1) / np.sqrt(seeds)
 
 
+@pytest.mark.slow  # uses the 40-second estimator fixture
 @pytest.mark.parametrize("name, h", [("mu_grain", 0.04), ("tau", 0.02)])
 def test_unbiased_against_common_random_number_differences(estimate, name, h):
     """dE[width]/dtheta of the coupled estimator against CRN central differences of the same random model.
@@ -108,6 +111,7 @@ def test_unbiased_against_common_random_number_differences(estimate, name, h):
     assert abs(cp - fd) < 3 * np.hypot(cp_sem, fd_sem), (cp, cp_sem, fd, fd_sem)
 
 
+@pytest.mark.slow  # uses the 40-second estimator fixture
 def test_finite_and_no_recompile_when_mu_changes(estimate):
     other = coupled_gradient(SCENE, {"mu_grain": 0.7, "mu_floor": 0.35, "tau": 0.15}, seeds=SEEDS, steps=STEPS,
                              names=NAMES, seed=5)

@@ -20,7 +20,8 @@ LOW = {"mu_grain": 0.5, "mu_floor": 0.3, "mu_wall": 0.4}  # low enough that trai
 
 @pytest.mark.parametrize("scene,plain,disordered", [
     (scenes.cylinder(9, 6, margin=12, lift_speed=0.5), FRICTION, FRICTION_DISORDER),  # lifted pipe: walls
-    (small_scene(3), FRICTION3D, FRICTION3D_DISORDER),
+    # 3D: 42 s, in the slow tier (the default tier's budget)
+    pytest.param(small_scene(3), FRICTION3D, FRICTION3D_DISORDER, marks=pytest.mark.slow),
 ])
 def test_sigma_zero_is_the_paper_rule_bit_for_bit(scene, plain, disordered):
     a = simulate(scene, plain, seeds=6, seed=2, params=LOW, max_steps=600)
@@ -154,6 +155,7 @@ def test_disorder_is_refused_where_it_means_nothing(capsys):
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # 15 s (the default tier's budget)
 def test_cli_simulate_and_sweep_with_disorder(capsys):
     assert main(["simulate", "--json", "--quiet", "--rule", "friction", "--disorder", "0.2", "--seeds", "4",
                  "--width-cells", "11", "--height-cells", "8"]) == 0
@@ -167,6 +169,7 @@ def test_cli_simulate_and_sweep_with_disorder(capsys):
     assert len(sw["sweeps"][0]["values"]) == 3
 
 
+@pytest.mark.slow  # 21 s (the default tier's budget); test_cli_simulate_and_sweep_with_disorder stays
 def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys):
     from calibrate.cli import main as cal_main
     from calibrate.judge import crest_at

@@ -30,6 +30,7 @@ def random_scene(rng, shape=(10, 14), fill=0.45, solid_frac=0.08):
     return scenes.Scene("random", init, solid)
 
 
+@pytest.mark.slow  # 31 s (the default tier's budget); the NumPy oracle tests of the friction step stay
 def test_huge_mu_is_the_moore_rule_bit_for_bit(rng):
     sc = scenes.cylinder(21, 14, margin=20)
     keys = ensemble_keys(5, 16)
@@ -106,6 +107,7 @@ def test_frictionless_pile_runs_to_the_edge_and_is_flagged():
 SWEEP_SCENE = scenes.cylinder(21, 14, margin=42)
 
 
+@pytest.mark.slow  # 21 s (the default tier's budget)
 def test_sim2_direction():
     """Towards Sim II: wider and lower than Sim I at the measured mu; wider still on a slippery floor.
 
@@ -168,6 +170,7 @@ def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
     assert abs(out["onset_deg"] - np.degrees(np.arctan(mu))) <= out["resolution_deg"] + 1e-4
 
 
+@pytest.mark.slow  # 13 s (the default tier's budget); the single-layer onset tests stay
 def test_tilt_onset_rises_with_mu_for_thick_layers():
     """Base sliding of a thick block; mu_grain is large so its 45-degree ends hold."""
     onsets = [onset_angle(FRICTION, {"mu_grain": 1e3, "mu_floor": m, "mu_wall": 0.43}, layers=2)["onset_deg"]

@@ -81,6 +81,7 @@ def test_pushes_point_outward_on_a_heap(moore_heap):
     assert radial.sum() > 0 and (radial < -1e-6).mean() < 0.1
 
 
+@pytest.mark.slow  # 27 s (the default tier's budget)
 def test_huge_mu_is_the_3d_moore_rule_bit_for_bit():
     huge = {"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6}
     a = simulate(SMALL, FRICTION3D, seeds=8, seed=2, params=huge)
@@ -88,6 +89,7 @@ def test_huge_mu_is_the_3d_moore_rule_bit_for_bit():
     assert np.array_equal(a.occ, b.occ) and a.steps == b.steps
 
 
+@pytest.mark.slow  # 29 s (the default tier's budget); test_moore3d.py's stays
 def test_mass_exact_every_step_with_solids_and_walls(pile_among_solids):
     """Random piles with solid cells, the wall term on: one grain count from first step to last."""
     occ, solid = pile_among_solids
@@ -111,6 +113,7 @@ def low_mu_ensemble():
     return simulate(SMALL, FRICTION3D, seeds=128, seed=3, params=LOW_MU)
 
 
+@pytest.mark.slow  # the 128-member ensemble to rest: 36 s with the next test (the default tier's budget)
 def test_friction_spreads_and_lowers_the_heap(low_mu_ensemble):
     r = low_mu_ensemble
     assert r.all_settled and r.mass_conserved and not r.edge_hit.any()
@@ -120,6 +123,7 @@ def test_friction_spreads_and_lowers_the_heap(low_mu_ensemble):
     assert cf["height_mm"]["mean"] < cg["height_mm"]["mean"]
 
 
+@pytest.mark.slow  # the 128-member ensemble above
 def test_quarter_turn_and_mirror_symmetry_of_ensemble_statistics(low_mu_ensemble):
     occ = low_mu_ensemble.occ
     d = metrics.diameters_cells(occ)
@@ -153,6 +157,7 @@ def _choices(occ, params, coin=0):
     return np.asarray(jax.jit(propose)(jnp.asarray(occ), {k: jnp.float32(v) for k, v in params.items()}))
 
 
+@pytest.mark.slow  # 26 s (the default tier's budget)
 def test_slides_point_away_from_the_centre_along_one_axis():
     """A stepped pyramid at tiny mu: every slide it proposes leads outward, along x or along y."""
     occ = np.zeros((3, 9, 9), bool)
@@ -193,6 +198,7 @@ def test_line_views_invert_on_a_non_square_lattice():
         assert np.array_equal(np.asarray(_unlines(lines, a.shape, axis)), np.asarray(a))
 
 
+@pytest.mark.slow  # 27 s (the default tier's budget)
 def test_a_grain_pushed_equally_along_x_and_y_slides_along_the_axis_its_coin_picks():
     """The corner grain of the pyramid's middle layer: equal force along +x and +y (an exact tie)."""
     occ = _pyramid()

@@ -152,6 +152,7 @@ def test_crest3d_on_built_heaps():
         metrics.crest3d(np.zeros((3, 4), bool))
 
 
+@pytest.mark.slow  # 25 s (the default tier's budget); the 2D command lines stay
 def test_cli_cylinder3d(capsys, tmp_path):
     import json
 

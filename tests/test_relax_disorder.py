@@ -56,6 +56,7 @@ def test_limits_and_edges():
     assert np.all(np.diff(g) > 0)
 
 
+@pytest.mark.slow  # 39 s (the default tier's budget); test_relax_friction.py's debug_nans test stays
 def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
     f = jax.jit(jax.grad(lambda th: relaxed_friction_run(SMALL, th, 40, disorder=True)[0].sum()))
     with jax.debug_nans(True):
@@ -72,7 +73,9 @@ def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
             assert all(np.isfinite(float(v)) for v in grad(*[jnp.float32(a) for a in args]))
 
 
-@pytest.mark.parametrize("sigma", [1e-4, 0.2, 3.0])
+# the extremes, about 10 s each, in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("sigma", [pytest.param(1e-4, marks=pytest.mark.slow), 0.2,
+                                   pytest.param(3.0, marks=pytest.mark.slow)])
 def test_disordered_twin_keeps_mass_and_bounds(rng, sigma):
     step = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disorder=True))
     th = {"mu_grain": 0.6, "mu_floor": 0.3, "mu_wall": 0.3, "disorder": sigma}

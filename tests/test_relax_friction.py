@@ -27,7 +27,8 @@ def _pile(rng, solid):
     return occ & ~solid & (rng.random((NZ, NX)) > 0.05)
 
 
-@pytest.mark.parametrize("solid", [None, WALLS], ids=["open", "walls"])
+# walls: 19 s, in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("solid", [None, pytest.param(WALLS, marks=pytest.mark.slow)], ids=["open", "walls"])
 def test_binary_cold_relaxed_step_is_the_exact_step(rng, solid):
     """tau -> 0 on binary states: the relaxed step reproduces every deterministic exact step.
 
@@ -55,7 +56,9 @@ def test_binary_cold_relaxed_step_is_the_exact_step(rng, solid):
     assert checked >= 100 and friction_moves >= 40, (checked, friction_moves)
 
 
-@pytest.mark.parametrize("tau", [1e-4, 1e-2, 1.0, 10.0])
+# the middle two temperatures in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("tau", [1e-4, pytest.param(1e-2, marks=pytest.mark.slow),
+                                 pytest.param(1.0, marks=pytest.mark.slow), 10.0])
 def test_fractional_states_keep_mass_and_bounds(rng, tau):
     step = jax.jit(lambda p, mu: relaxed_friction_step(p, mu, WALLS))
     for _ in range(10):
@@ -88,7 +91,7 @@ def test_relaxed_cylinder_run_conserves_mass_and_narrows_with_mu_floor():
     assert widths[0] > widths[1] > widths[2]
 
 
-@pytest.mark.slow  # 16 gradients of each estimator under debug_nans: about 30 s (the default tier's 8-minute budget)
+@pytest.mark.slow  # 16 gradients of each estimator under debug_nans: about 30 s (the default tier's budget)
 def test_gradients_finite_under_debug_nans_and_no_recompile():
     """No NaN or inf in either estimator at tau in {1, 0.1, 0.01, 0.001}; mu and tau never recompile."""
     from calibrate.estimators.score import _estimator as score_estimator
@@ -119,6 +122,7 @@ def test_float64_agrees_with_float32():
     assert abs(float(relax.soft_width_cells(p32)) - w64) < 1e-3 * w64
 
 
+@pytest.mark.slow  # 31 s (the default tier's budget)
 def test_exact_residual_is_the_relaxed_jacobian_applied_to_the_given_crest():
     """grad(exact_crest = c) = J^T dL/dcrest(c): c = the relaxed crest gives the relaxed gradient; c = target gives 0."""
     a = relaxed_gradient(SCENE, {"tau": 0.5}, steps=60)
@@ -133,6 +137,7 @@ def test_exact_residual_is_the_relaxed_jacobian_applied_to_the_given_crest():
     assert w["grad"]["mu_floor"] < 0 and w["width_mm"] == a["width_mm"]
 
 
+@pytest.mark.slow  # 28 s (the default tier's budget)
 def test_detached_gradient_is_finite_and_differs():
     full = relaxed_gradient(SCENE, {"tau": 0.05, "mu_floor": 0.25}, steps=60)
     det = relaxed_gradient(SCENE, {"tau": 0.05, "mu_floor": 0.25}, steps=60, detach_forces=True)

@@ -20,6 +20,7 @@ from jaxca.rules.friction import STOCHASTIC_FRICTION3D
 SCENE = default_scene()
 
 
+@pytest.mark.slow  # 27 s (the default tier's budget)
 def test_cold_stochastic_rule_is_the_exact_rule():
     keys = ensemble_keys(4, 16)
     a = simulate(SCENE, FRICTION, keys=keys)
@@ -71,7 +72,7 @@ def test_cold_stochastic_3d_rule_is_the_exact_3d_rule():
     assert not np.array_equal(a.occ, simulate(SMALL3, MOORE3D, keys=keys).occ)  # the slides were live
 
 
-@pytest.mark.slow  # two 3D ensembles to rest: about 20 s (the default tier's 8-minute budget)
+@pytest.mark.slow  # two 3D ensembles to rest: about 20 s (the default tier's budget)
 def test_hot_stochastic_3d_rule_keeps_mass_and_spreads_more():
     keys = ensemble_keys(4, 8)
     cold = simulate(SMALL3, FRICTION3D, keys=keys)

@@ -89,7 +89,8 @@ def test_3d_moore_fluxes_are_the_exact_expectation_on_binary_states(rng):
         assert float(jnp.abs(jnp.where(WALLS, p, 0.0)).max()) < 1e-6
 
 
-@pytest.mark.parametrize("walls", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["open", "walls"])
+@pytest.mark.slow  # 47 s (the default tier's budget): the 2D twin's exact-step test stays in the default tier
+@pytest.mark.parametrize("walls", [False, True], ids=["open", "walls"])
 def test_binary_cold_relaxed_step_is_the_exact_step(rng, walls):
     """tau -> 0 (and, with walls, sigma = 0 with disorder) on binary states: the 3D twin's step is every
     deterministic exact step.
@@ -122,6 +123,7 @@ def test_binary_cold_relaxed_step_is_the_exact_step(rng, walls):
     assert tie_free.sum() >= 60 and friction_moves.sum() >= 25, (tie_free.sum(), friction_moves.sum())
 
 
+@pytest.mark.slow  # 34 s (the default tier's budget); the 2D twin's stays
 def test_fractional_states_keep_mass_and_bounds(rng):
     """Random fractional states, tau and sigma from cold to hot: mass to rounding, p in [0, 1], no grain in a solid."""
     p0 = (rng.random((B, NZ, NX, NY)) * (rng.random((B, NZ, NX, NY)) < 0.7) * ~WALLS).astype(np.float32)
@@ -139,6 +141,7 @@ def test_fractional_states_keep_mass_and_bounds(rng):
             assert float(jnp.abs(jnp.where(WALLS, p, 0.0)).max()) < 1e-6
 
 
+@pytest.mark.slow  # 23 s (the default tier's budget); the 2D one stays
 def test_huge_friction_is_the_relaxed_3d_moore_rule(rng):
     p = rng.random((B, NZ, NX, NY)).astype(np.float32)
     mu = {n: jnp.full(B, 1e6, jnp.float32) for n in MU}
