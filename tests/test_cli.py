@@ -56,9 +56,10 @@ def test_progress_on_stderr(capsys):
     ["--rule", "friction", "--scene", "tilt", "--lift-speed", "1"],
     ["--rule", "friction", "--mu-floor", "1e39"],
 ])
-def test_bad_input_one_line_no_traceback(argv, capsys):
+@pytest.mark.filterwarnings("error")  # a warning would be one more line on a real command line's stderr
+def test_bad_input_one_line_no_traceback(argv, capfd):
     assert _exit_code(["simulate", "--quiet", *argv]) == 2
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and "error" in err
 
@@ -105,9 +106,10 @@ def test_sweep_cli(capsys, tmp_path):
     ["sweep", "--param", "mu_floor=-1:2:3"],
     ["sweep", "--param", "mu_wall=0.1:1:3"],
 ])
-def test_bad_friction_input_one_line(argv, capsys):
+@pytest.mark.filterwarnings("error")
+def test_bad_friction_input_one_line(argv, capfd):
     assert _exit_code([*argv, "--quiet"]) == 2
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 

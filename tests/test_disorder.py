@@ -169,7 +169,7 @@ def test_cli_simulate_and_sweep_with_disorder(capsys):
     assert len(sw["sweeps"][0]["values"]) == 3
 
 
-@pytest.mark.slow  # 21 s (the default tier's budget); test_cli_simulate_and_sweep_with_disorder stays
+@pytest.mark.slow  # 21 s (the default tier's budget)
 def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys):
     from calibrate.cli import main as cal_main
     from calibrate.judge import crest_at

@@ -30,7 +30,6 @@ def random_scene(rng, shape=(10, 14), fill=0.45, solid_frac=0.08):
     return scenes.Scene("random", init, solid)
 
 
-@pytest.mark.slow  # 31 s (the default tier's budget); the NumPy oracle tests of the friction step stay
 def test_huge_mu_is_the_moore_rule_bit_for_bit(rng):
     sc = scenes.cylinder(21, 14, margin=20)
     keys = ensemble_keys(5, 16)

@@ -81,7 +81,7 @@ def test_pushes_point_outward_on_a_heap(moore_heap):
     assert radial.sum() > 0 and (radial < -1e-6).mean() < 0.1
 
 
-@pytest.mark.slow  # 27 s (the default tier's budget)
+@pytest.mark.slow  # 27 s (the default tier's budget); the 2D one stays
 def test_huge_mu_is_the_3d_moore_rule_bit_for_bit():
     huge = {"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6}
     a = simulate(SMALL, FRICTION3D, seeds=8, seed=2, params=huge)
@@ -89,7 +89,7 @@ def test_huge_mu_is_the_3d_moore_rule_bit_for_bit():
     assert np.array_equal(a.occ, b.occ) and a.steps == b.steps
 
 
-@pytest.mark.slow  # 29 s (the default tier's budget); test_moore3d.py's stays
+@pytest.mark.slow  # 29 s (the default tier's budget); the open 3D oracle test in test_baseline.py counts the grains every step
 def test_mass_exact_every_step_with_solids_and_walls(pile_among_solids):
     """Random piles with solid cells, the wall term on: one grain count from first step to last."""
     occ, solid = pile_among_solids

@@ -56,7 +56,6 @@ def test_limits_and_edges():
     assert np.all(np.diff(g) > 0)
 
 
-@pytest.mark.slow  # 39 s (the default tier's budget); test_relax_friction.py's debug_nans test stays
 def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
     f = jax.jit(jax.grad(lambda th: relaxed_friction_run(SMALL, th, 40, disorder=True)[0].sum()))
     with jax.debug_nans(True):
