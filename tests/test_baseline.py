@@ -42,6 +42,7 @@ def test_numpy_runs_stop_when_settled(rng):
     assert np.array_equal(baseline.moore_step(out, None, rng.random(out.shape) < 0.5), out)
 
 
+@pytest.mark.slow  # 15 s (the default tier's budget); the 3D friction oracle test stays
 def test_numpy_moore3d_step_equals_jax_bit_for_bit(rng):
     """Random 3D piles with solid cells, 16 members, every step."""
     from jaxca.rules import MOORE3D

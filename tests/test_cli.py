@@ -82,6 +82,7 @@ def test_bad_input_through_the_entry_point(argv):
     assert len(p.stderr.strip().splitlines()) == 1 and "error" in p.stderr
 
 
+@pytest.mark.slow  # 23 s (the default tier's budget)
 def test_friction_and_tilt_cli(capsys):
     out = run_json(capsys, "--rule", "friction", "--seeds", "2", "--width-cells", "9", "--height-cells", "6",
                    "--mu-grain", "0.9", "--mu-floor", "0.43")

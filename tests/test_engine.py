@@ -16,7 +16,8 @@ def random_scene(rng, shape=(9, 11), fill=0.45, solid_frac=0.1):
     return scenes.Scene("random", init, solid)
 
 
-@pytest.mark.parametrize("rule", RULES, ids=lambda r: r.name)
+# von Neumann: 17 s, in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("rule", [MOORE, pytest.param(NEUMANN, marks=pytest.mark.slow)], ids=lambda r: r.name)
 def test_matches_numpy_reference_bit_for_bit(rule, rng):
     for trial in range(4):
         scene = random_scene(rng)

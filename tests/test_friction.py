@@ -177,7 +177,8 @@ def test_tilt_onset_rises_with_mu_for_thick_layers():
     assert onsets[0] < onsets[1] < onsets[2]
 
 
-@pytest.mark.parametrize("layers", [2, 3])
+# 3 layers: 11 s, in the slow tier (the default tier's budget)
+@pytest.mark.parametrize("layers", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_a_45_degree_step_holds_iff_mu_grain_reaches_tan_45(layers):
     """Eq. 1 on a step: the block's 45-degree ends slide on the level iff mu_grain < tan(45 deg) = 1."""
     base = {"mu_floor": 1e3, "mu_wall": 0.43}

@@ -87,6 +87,7 @@ def test_disordered_twin_keeps_mass_and_bounds(rng, sigma):
         assert float(p.min()) >= -1e-6 and float(p.max()) <= 1 + 1e-6
 
 
+@pytest.mark.slow  # 16 s (the default tier's budget)
 def test_sigma_zero_twin_is_the_cold_twin_on_binary_piles(rng):
     """At sigma 0 every disordered test is the hard one: the cold (tau -> 0) twin on binary piles."""
     cold = jax.jit(lambda p, th: relaxed_friction_step(p, th, None))

@@ -145,6 +145,7 @@ def test_detached_gradient_is_finite_and_differs():
     assert det["grad"]["mu_floor"] != full["grad"]["mu_floor"]
 
 
+@pytest.mark.slow  # 16 s (the default tier's budget)
 def test_hand_written_scan_gradients_equal_autodiff():
     """The custom reverse-mode rules of the row recursions give autodiff's gradients (ties of max included)."""
     from jaxca.twin import friction as rf
