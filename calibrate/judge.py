@@ -43,10 +43,10 @@ def small_scene(dim: int = 2):
     return scenes.cylinder(11, 8, margin=24) if dim == 2 else scenes.cylinder3d(diameter=7, height=5, margin=7)
 
 
-def rule_for(scene, disorder: bool = False):
+def rule_for(scene, disordered: bool = False):
     """The exact friction rule of the scene's dimension: FRICTION (2D) or FRICTION3D, or their disordered forms."""
     rule = FRICTION3D if scene.ndim == 3 else FRICTION
-    return with_disorder(rule) if disorder else rule
+    return with_disorder(rule) if disordered else rule
 
 
 def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False, stop_at_edge=False,

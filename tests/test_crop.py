@@ -124,7 +124,7 @@ def test_crop_is_exact_on_the_main_jobs_scene(recorded):
     from calibrate.judge import default_scene, rule_for
 
     scene = default_scene(3)
-    rule = rule_for(scene, disorder=True)
+    rule = rule_for(scene, disordered=True)
     p = {"mu_grain": 0.4718, "mu_floor": 0.7183, "disorder": 0.2}
     a = simulate(scene, rule, seeds=4, seed=1, params=p)
     b = simulate(scene, rule, seeds=4, seed=1, params=p, crop=False)

@@ -57,7 +57,7 @@ def test_limits_and_edges():
 
 
 def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
-    f = jax.jit(jax.grad(lambda th: relaxed_friction_run(SMALL, th, 40, disorder=True)[0].sum()))
+    f = jax.jit(jax.grad(lambda th: relaxed_friction_run(SMALL, th, 40, disordered=True)[0].sum()))
     with jax.debug_nans(True):
         for sigma in (0.0, 1e-4, 0.2, 1.0, 3.0):
             for mu in (0.0, 1e-6, 0.5, 1e6):
@@ -76,7 +76,7 @@ def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
 @pytest.mark.parametrize("sigma", [pytest.param(1e-4, marks=pytest.mark.slow), 0.2,
                                    pytest.param(3.0, marks=pytest.mark.slow)])
 def test_disordered_twin_keeps_mass_and_bounds(rng, sigma):
-    step = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disorder=True))
+    step = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disordered=True))
     th = {"mu_grain": 0.6, "mu_floor": 0.3, "mu_wall": 0.3, "disorder": sigma}
     for _ in range(5):
         p = jnp.asarray(rng.random((8, 16)) * (rng.random((8, 16)) < 0.7), jnp.float32)
@@ -91,7 +91,7 @@ def test_disordered_twin_keeps_mass_and_bounds(rng, sigma):
 def test_sigma_zero_twin_is_the_cold_twin_on_binary_piles(rng):
     """At sigma 0 every disordered test is the hard one: the cold (tau -> 0) twin on binary piles."""
     cold = jax.jit(lambda p, th: relaxed_friction_step(p, th, None))
-    dis = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disorder=True))
+    dis = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disordered=True))
     mu = {"mu_grain": 0.9, "mu_floor": 0.2, "mu_wall": 0.43}
     differ = 0
     for _ in range(40):
@@ -154,7 +154,7 @@ def test_one_disordered_twin_step_is_nearer_the_exact_disordered_expectation_tha
     nz, nx = 8, 16
     scene = scenes.Scene("r", np.zeros((nz, nx), bool), np.zeros((nz, nx), bool))
     exact = jax.jit(jax.vmap(make_step(scene, FRICTION_DISORDER), in_axes=(None, 0, None)))
-    twin = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disorder=True))
+    twin = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disordered=True))
     keys = jax.random.split(jax.random.key(3), 1024)
     soft = hard = 0.0
     for _ in range(30):

@@ -46,7 +46,7 @@ def _twin(walls: bool, disorder: bool):
     """The twin's step on B states, each with its own mu, at one temperature (tau, or sigma with ``disorder``)."""
     name = "disorder" if disorder else "tau"
     solid = WALLS if walls else None
-    return jax.jit(jax.vmap(lambda q, m, t: relaxed_friction_step(q, {**m, name: t}, solid, disorder=disorder),
+    return jax.jit(jax.vmap(lambda q, m, t: relaxed_friction_step(q, {**m, name: t}, solid, disordered=disorder),
                             in_axes=(0, 0, None)))
 
 
@@ -165,7 +165,7 @@ def test_static_3d_scene_run_and_gradients_finite_under_debug_nans():
         w, h = soft_crest3d_mm(p)
         return w + h, p
 
-    g_run = jax.jit(jax.grad(lambda th: crest(relaxed_friction_run(TINY, th, 12, disorder=True)), has_aux=True))
+    g_run = jax.jit(jax.grad(lambda th: crest(relaxed_friction_run(TINY, th, 12, disordered=True)), has_aux=True))
     p1 = jnp.asarray(TINY.init * np.random.default_rng(0).uniform(0.3, 1.0, TINY.init.shape), jnp.float32)
     g_step = jax.jit(jax.grad(lambda th: crest(relaxed_friction_step(p1, th))[0]))
     with jax.debug_nans(True):

@@ -5,7 +5,7 @@ Forward, every member runs the *exact* disordered friction CA
 scene; its own quenched field from its own key) for ``steps`` steps: the states ``s_0 .. s_T`` are binary and the crest
 is the exact one.  Backward, each step is differentiated as the twin's step
 of the disordered rule (:func:`jaxca.twin.friction.relaxed_friction_step`
-with ``disorder=True``: every slide test the probability that the
+with ``disordered=True``: every slide test the probability that the
 disordered threshold is exceeded) evaluated on the exact state::
 
     p_{t+1} = s_{t+1} + q(p_t) - stop_gradient(q(p_t)),   q = relaxed step,
@@ -69,7 +69,7 @@ def _estimator(scene, steps: int):
         def crest(th):
             @jax.checkpoint
             def body(p, s_next):
-                q = relaxed_friction_step(p, th, solid, detach_forces=True, disorder=True)
+                q = relaxed_friction_step(p, th, solid, detach_forces=True, disordered=True)
                 return s_next + (q - jax.lax.stop_gradient(q)), None
 
             p_t, _ = jax.lax.scan(body, occ0.astype(jnp.float32), hard)

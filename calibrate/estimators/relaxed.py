@@ -37,9 +37,9 @@ from calibrate.estimators.score import stochastic_rule_for
 
 
 @functools.lru_cache(maxsize=16)
-def _estimator(scene, steps: int, detach_forces: bool, disorder: bool = False):
+def _estimator(scene, steps: int, detach_forces: bool, disordered: bool = False):
     def crest(theta):
-        p = relaxed_friction_run(scene, theta, steps, detach_forces=detach_forces, disorder=disorder)
+        p = relaxed_friction_run(scene, theta, steps, detach_forces=detach_forces, disordered=disordered)
         w, h = soft_crest_any_mm(p)
         return jnp.stack([w, h]), jnp.sum(p)
 
@@ -78,12 +78,12 @@ def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=
       "height_mm" (the relaxed crest), "mass"}``.
     """
     check_relaxable(scene)
-    disorder = "disorder" in params and "tau" not in params
-    p = resolve_params(scene, rule_for(scene, True) if disorder else stochastic_rule_for(scene), params, 1)
+    disordered = "disorder" in params and "tau" not in params
+    p = resolve_params(scene, rule_for(scene, True) if disordered else stochastic_rule_for(scene), params, 1)
     theta = {k: v[0] for k, v in p.items()}
     use_ext = exact_crest is not None
     ext = jnp.asarray(exact_crest if use_ext else (0.0, 0.0), jnp.float32)
-    value, crest, mass, g, rows = _estimator(scene, int(steps), bool(detach_forces), disorder)(theta, target, ext,
+    value, crest, mass, g, rows = _estimator(scene, int(steps), bool(detach_forces), disordered)(theta, target, ext,
                                                                                                   use_ext)
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": float(crest[0]),
             "dcrest": {k: [float(rows[0][k]), float(rows[1][k])] for k in g},

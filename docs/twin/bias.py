@@ -3,7 +3,7 @@
 Run from the repository root: ``.venv/bin/python docs/twin/bias.py`` (about 3 minutes on 2 cores).
 On the 2D calibration scene, at the 3 x 3 grid of the gradient check
 (:data:`calibrate.estimators.gradcheck.GRID_2D`) and sigma in {0.1, 0.2, 0.3}: the twin's soft crest
-(``relaxed_friction_run(..., disorder=True)``) after T in {100, 150, 300} steps (the relaxed fit's
+(``relaxed_friction_run(..., disordered=True)``) after T in {100, 150, 300} steps (the relaxed fit's
 horizon is 150), against the exact disordered ensemble's mean crest (64 members, run to rest).
 Writes ``bias.json`` and ``bias.md`` here.
 """
@@ -28,7 +28,7 @@ SEEDS = 64
 
 def main():
     scene = default_scene()
-    runs = {T: jax.jit(lambda th, T=T: soft_crest_mm(relaxed_friction_run(scene, th, T, disorder=True)))
+    runs = {T: jax.jit(lambda th, T=T: soft_crest_mm(relaxed_friction_run(scene, th, T, disordered=True)))
             for T in HORIZONS}
     rows = []
     t0 = time.perf_counter()

@@ -16,7 +16,7 @@ One module per concept, each importing only those above it in this list:
 The solid (pipe-lift) schedule belongs to the scene
 (:meth:`jaxca.scenes.Scene.solid_fn`, :meth:`jaxca.scenes.Scene.schedule_done`);
 what a rule needs (``extra_bits``, ``default_params``) it declares in
-:class:`jaxca.rules.GravityRule`.
+:class:`jaxca.rules.Rule`.
 """
 from jaxca.engine import packed
 from jaxca.engine.devices import check_devices, member_sharding, place

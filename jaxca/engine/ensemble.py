@@ -25,7 +25,7 @@ from jaxca.engine.devices import place
 from jaxca.engine.params import check_int, resolve_params
 from jaxca.engine.settle import dense_runner, run_chunks, run_to_rest, settled_members, start_carry
 from jaxca.engine.step import check_shape
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 from jaxca.scenes import Scene
 
 
@@ -52,7 +52,7 @@ class Result:
     """
 
     scene: Scene
-    rule: GravityRule
+    rule: Rule
     occ: np.ndarray
     steps: int
     settle_step: np.ndarray
@@ -77,7 +77,7 @@ BACKENDS = ("dense", "packed")
 
 def simulate(
     scene: Scene,
-    rule: GravityRule,
+    rule: Rule,
     *,
     seeds: int = 1,
     seed: int = 0,
@@ -202,7 +202,7 @@ def check_scene_rule(scene, rule) -> None:
     """``ValueError`` unless ``scene`` is a :class:`Scene` and ``rule`` a rule object of its dimension."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a jaxca Scene (jaxca.scenes), got {type(scene).__name__}")
-    if not isinstance(rule, GravityRule):
+    if not isinstance(rule, Rule):
         hint = f" (use jaxca.rules.get_rule({rule!r}))" if isinstance(rule, str) else ""
         raise ValueError(f"rule must be a jaxca rule object, got {type(rule).__name__}{hint}")
     check_shape(scene, rule)
@@ -243,7 +243,7 @@ def _check_init(scene: Scene, init, n: int) -> np.ndarray:
     return occ0
 
 
-def trajectory(scene: Scene, rule: GravityRule, *, seed: int = 0, member: int = 0, params: Optional[Mapping] = None,
+def trajectory(scene: Scene, rule: Rule, *, seed: int = 0, member: int = 0, params: Optional[Mapping] = None,
                max_steps: int = 2000, every: int = 1) -> list:
     """The states of one ensemble member, step by step, until it has settled (dense backend).
 

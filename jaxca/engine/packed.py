@@ -5,7 +5,7 @@ neighbourhood and one coin.  Storing member ``j`` of a group of 32 in bit
 ``j`` of every cell's uint32 word, one bitwise operation updates 32 members
 at once, and a neighbour read is a plain array shift (no bit shifts across
 words, no edge carries).  The rule's own code is shared with the dense
-backend: :meth:`jaxca.rules.GravityRule.move_masks` uses only ``& | ^ ~``,
+backend: :meth:`jaxca.rules.Rule.move_masks` uses only ``& | ^ ~``,
 so it runs on bool cells and on words alike.
 
 **Layout.**  ``words``: uint32 ``(G, *shape)``, ``G = ceil(B / 32)``; member
@@ -46,7 +46,7 @@ import numpy as np
 from jaxca.engine.devices import place
 from jaxca.engine.settle import run_chunks, settle_loop
 from jaxca.lattice import neighbour, side_edge_mask
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 from jaxca.scenes import Scene
 
 WORD = 32
@@ -59,9 +59,9 @@ ensemble's root is ``key(seed) = [0, seed]`` and its members' keys are
 threefry hashes of it, so the packed groups' keys are distinct from them."""
 
 
-def supports(rule: GravityRule) -> bool:
+def supports(rule: Rule) -> bool:
     """Can ``rule`` run bit-sliced?  It needs :meth:`move_masks`, three moves and ranks (0, 1, 1)."""
-    return (type(rule).move_masks is not GravityRule.move_masks and len(rule.moves) == 3
+    return (type(rule).move_masks is not Rule.move_masks and len(rule.moves) == 3
             and tuple(rule.ranks) == (0, 1, 1))
 
 
@@ -96,7 +96,7 @@ def unpack(words, members: int) -> np.ndarray:
     return bits.reshape(-1, *words.shape[1:])[:members]
 
 
-def make_packed_step(rule: GravityRule):
+def make_packed_step(rule: Rule):
     """One step of one group: ``step(words, coin, solid) -> words``.
 
     Args:
@@ -150,7 +150,7 @@ def _member_bits(x, axes):
 
 
 @functools.lru_cache(maxsize=64)
-def packed_runner(scene: Scene, rule: GravityRule):
+def packed_runner(scene: Scene, rule: Rule):
     """Jitted chunk runner of a packed ensemble (the loop is :func:`jaxca.engine.settle.settle_loop`).
 
     ``run(words, gkeys, params, t, last_move, edge_hit, t_stop)`` with words
@@ -173,7 +173,7 @@ def packed_runner(scene: Scene, rule: GravityRule):
     return jax.jit(run)
 
 
-def simulate_packed(scene: Scene, rule: GravityRule, seed, n, occ0, p, max_steps, chunk, progress, devices,
+def simulate_packed(scene: Scene, rule: Rule, seed, n, occ0, p, max_steps, chunk, progress, devices,
                     first_group=0):
     """The packed backend of :func:`jaxca.engine.simulate`.
 

@@ -14,11 +14,11 @@ from typing import Mapping, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 from jaxca.scenes import Scene, check_scene_param
 
 
-def resolve_params(scene: Scene, rule: GravityRule, params: Optional[Mapping], n: int) -> dict:
+def resolve_params(scene: Scene, rule: Rule, params: Optional[Mapping], n: int) -> dict:
     """Fill defaults, validate outside jit, and broadcast each param to ``(n,)``."""
     names = scene.param_names + rule.param_names
     merged = {**scene.default_params(), **rule.default_params()}

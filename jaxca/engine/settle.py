@@ -40,7 +40,7 @@ import numpy as np
 from jaxca.engine.devices import commit_like
 from jaxca.engine.step import State, make_step, site_bits, step_bits
 from jaxca.lattice import side_edge_mask
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 from jaxca.scenes import Scene
 
 
@@ -98,7 +98,7 @@ def settled_members(scene: Scene, params, steps: int, last_move) -> np.ndarray:
     return (steps > 0) & (last_move < steps - 1) & done
 
 
-def dense_runner(scene: Scene, rule: GravityRule, stop_at_edge: bool = False):
+def dense_runner(scene: Scene, rule: Rule, stop_at_edge: bool = False):
     """Jitted chunk runner of the dense backend for (scene, rule); everything traced is an argument.
 
     ``run(occ, keys, params, t, last_move, edge_hit, t_stop)`` with ``occ``
@@ -111,7 +111,7 @@ def dense_runner(scene: Scene, rule: GravityRule, stop_at_edge: bool = False):
 
 
 @functools.lru_cache(maxsize=64)
-def _cached_dense_runner(scene: Scene, rule: GravityRule, stop_at_edge: bool):
+def _cached_dense_runner(scene: Scene, rule: Rule, stop_at_edge: bool):
     step = make_step(scene, rule)
     done_fn = scene.schedule_done()
     edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
@@ -190,7 +190,7 @@ def _height(occ) -> int:
     return int(np.nonzero(rows)[0].max()) + 1 if rows.any() else 0
 
 
-def run_to_rest(scene: Scene, rule: GravityRule, stop_at_edge, occ, keys, params, max_steps, chunk,
+def run_to_rest(scene: Scene, rule: Rule, stop_at_edge, occ, keys, params, max_steps, chunk,
                 progress=False, crop=True):
     """Run a placed dense ensemble to rest: ``(occ, t, last_move, edge_hit, heights)``, ``occ`` as numpy.
 

@@ -3,7 +3,7 @@
 One step of the CA, for any rule and any lattice dimension:
 
 1. **Propose.**  Every grain computes one proposed move from the *old*
-   state (:meth:`jaxca.rules.GravityRule.propose`).  Rules only propose
+   state (:meth:`jaxca.rules.Rule.propose`).  Rules only propose
    moves into vacant, non-solid cells.
 2. **Accept.**  Every vacant cell accepts at most one proposer: the lowest
    acceptance rank first (a grain from straight above beats the diagonal or
@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxca.lattice import neighbour
-from jaxca.rules.base import Context, GravityRule, materialise
+from jaxca.rules.base import Context, Rule, materialise
 from jaxca.scenes import Scene
 
 
@@ -169,13 +169,13 @@ def _blocked_at(blocked, offset):
     return neighbour(blocked, offset, True)
 
 
-def check_shape(scene: Scene, rule: GravityRule):
+def check_shape(scene: Scene, rule: Rule):
     """``ValueError`` unless ``rule`` and ``scene`` have the same lattice dimension."""
     if scene.ndim != rule.ndim:
         raise ValueError(f"rule {rule.name!r} is {rule.ndim}-D but scene {scene.name!r} is {scene.ndim}-D")
 
 
-def make_step(scene: Scene, rule: GravityRule, with_aux: bool = False):
+def make_step(scene: Scene, rule: Rule, with_aux: bool = False):
     """Build the pure one-step update of ``rule`` on ``scene``.
 
     Returns:

@@ -17,7 +17,7 @@ Every rule exposes
 * ``runout_bound(height)``: the furthest a grain starting ``height`` rows
   above the floor can travel sideways, or ``None`` if unbounded.
 """
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 from jaxca.rules.friction import FRICTION, FRICTION3D, FRICTION3D_DISORDER, FRICTION_DISORDER, with_disorder
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
@@ -26,7 +26,7 @@ from jaxca.rules.neumann import NEUMANN
 RULES = {r.name: r for r in (NEUMANN, MOORE, FRICTION, MOORE3D, FRICTION3D)}
 
 
-def get_rule(name: str) -> GravityRule:
+def get_rule(name: str) -> Rule:
     """Look a rule up by its CLI name; raises ``ValueError`` for unknown names."""
     try:
         return RULES[name]
@@ -34,5 +34,5 @@ def get_rule(name: str) -> GravityRule:
         raise ValueError(f"unknown rule {name!r}; choose from {sorted(RULES)}") from None
 
 
-__all__ = ["FRICTION", "FRICTION3D", "FRICTION3D_DISORDER", "FRICTION_DISORDER", "GravityRule", "MOORE", "MOORE3D",
+__all__ = ["FRICTION", "FRICTION3D", "FRICTION3D_DISORDER", "FRICTION_DISORDER", "Rule", "MOORE", "MOORE3D",
            "NEUMANN", "RULES", "get_rule", "with_disorder"]

@@ -64,8 +64,8 @@ def materialise(x, t):
 
 
 @dataclass(frozen=True)
-class GravityRule(abc.ABC):
-    """Base of the gravity rules: static description plus a proposal function.
+class Rule(abc.ABC):
+    """Base of every rule (gravity and friction): its static description plus a proposal function.
 
     Rules are frozen and hashable, so they can be static configuration of a
     jitted simulator.
@@ -100,7 +100,7 @@ class GravityRule(abc.ABC):
         The engine draws one uint32 per cell from the member's key alone
         (:func:`jaxca.engine.step.site_bits`), so they are the same at every
         step: a property of the lattice site, not of the step.  A rule that
-        needs them overrides this (the friction rule with ``disorder=True``).
+        needs them overrides this (the friction rule with ``disordered=True``).
         """
         return False
 

@@ -79,7 +79,7 @@ import numpy as np
 from jaxca.forces import PUSH_K, _shift_x, directions, force_pass, offset
 from jaxca.lattice import grouped, neighbour, scan_x
 from jaxca.paper import MEASURED_MU
-from jaxca.rules.base import GravityRule, materialise
+from jaxca.rules.base import Rule, materialise
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
 
@@ -266,7 +266,7 @@ flip = lambda a: a[..., ::-1]
 
 
 @dataclass(frozen=True)
-class FrictionRule(GravityRule):
+class FrictionRule(Rule):
     """Gravity plus the horizontal-force / friction rule of Section 4 (module docstring).
 
     Build one with :meth:`build`; the ``moves``, ``ranks``, ``ndim`` and
@@ -282,18 +282,18 @@ class FrictionRule(GravityRule):
       step_thrust: add the step thrust W tan(beta) of step-edge grains to
         their push for the Eq. 1 test (docs/friction-model.md section 6a);
         ``False`` gives the rule without it, for comparison.
-      disorder: quenched friction disorder (docs/friction-model.md section
+      disordered: quenched friction disorder (docs/friction-model.md section
         11): the traced parameter ``disorder`` (sigma >= 0) scales each
         site's base-contact mu by :func:`disorder_factor`, a mean-1
         log-normal drawn once per member and site from the member's key.
         At sigma = 0 the rule is the one without disorder, bit for bit.
     """
 
-    gravity: GravityRule = MOORE
+    gravity: Rule = MOORE
     decide: str = "threshold"
     push_k: float = PUSH_K
     step_thrust: bool = True
-    disorder: bool = False
+    disordered: bool = False
 
     @classmethod
     def build(cls, name, gravity, decide="threshold", **fields):
@@ -326,16 +326,16 @@ class FrictionRule(GravityRule):
 
     @property
     def site_bits(self):
-        return self.disorder
+        return self.disordered
 
     @property
     def param_names(self):
         return (("mu_grain", "mu_floor", "mu_wall") + (("tau",) if self.decide == "random" else ())
-                + (("disorder",) if self.disorder else ()))
+                + (("disorder",) if self.disordered else ()))
 
     def default_params(self):
         return dict(MEASURED_MU, **({"tau": 0.1} if self.decide == "random" else {}),
-                    **({"disorder": 0.0} if self.disorder else {}))
+                    **({"disorder": 0.0} if self.disordered else {}))
 
     def check_param(self, name, value):
         if name == "tau":
@@ -360,7 +360,7 @@ class FrictionRule(GravityRule):
             ctx.occ, ctx.solid, p["mu_grain"], p["mu_floor"],
             p["mu_wall"] if ctx.solid is not None else None,
             weight=weight, glued=ctx.glued, k=self.push_k,
-            mu_factor=disorder_factor(ctx.site, p["disorder"]) if self.disorder else None,
+            mu_factor=disorder_factor(ctx.site, p["disorder"]) if self.disordered else None,
         )
         if self.step_thrust:
             # Eq. 1 on a step (docs section 6a): the grain's own weight
@@ -580,19 +580,19 @@ FRICTION3D = FrictionRule.build("friction3d", MOORE3D)
 STOCHASTIC_FRICTION3D = FrictionRule.build("friction3d-stochastic", MOORE3D, "random")
 """:data:`FRICTION3D` with random slide decisions (32 extra bits per cell: x low, y high)."""
 
-FRICTION_DISORDER = FrictionRule.build("friction-disorder", MOORE, disorder=True)
+FRICTION_DISORDER = FrictionRule.build("friction-disorder", MOORE, disordered=True)
 """:data:`FRICTION` with quenched friction disorder: the traced parameter ``disorder`` (sigma, default 0)."""
 
-FRICTION3D_DISORDER = FrictionRule.build("friction3d-disorder", MOORE3D, disorder=True)
+FRICTION3D_DISORDER = FrictionRule.build("friction3d-disorder", MOORE3D, disordered=True)
 """:data:`FRICTION3D` with quenched friction disorder (sigma ``disorder``, default 0)."""
 
 
 
-def with_disorder(rule: GravityRule) -> FrictionRule:
+def with_disorder(rule: Rule) -> FrictionRule:
     """The quenched-disorder form of a friction rule (``FRICTION`` -> ``FRICTION_DISORDER``); ``ValueError`` otherwise."""
     if not isinstance(rule, FrictionRule):
         raise ValueError(f"friction disorder applies to the friction rules, not to {rule.name!r}")
-    if rule.disorder:
+    if rule.disordered:
         return rule
     if rule.decide != "threshold":
         raise ValueError(f"friction disorder is built on the threshold rules, not on {rule.name!r}")

@@ -60,7 +60,7 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 
 EDGES = ((-1, -1, 0), (-1, 1, 0), (-1, 0, -1), (-1, 0, 1))
 CORNERS = ((-1, -1, -1), (-1, -1, 1), (-1, 1, -1), (-1, 1, 1))
@@ -108,7 +108,7 @@ def moore3d_choice(occ, blocked_at, coin):
 
 
 @dataclass(frozen=True)
-class Moore3DRule(GravityRule):
+class Moore3DRule(Rule):
     """Moore's neighbourhood on a cubic lattice, gravity only (module docstring)."""
 
     def propose(self, ctx):

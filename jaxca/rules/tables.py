@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from jaxca.rules.base import GravityRule
+from jaxca.rules.base import Rule
 
 
 def first_move(masks):
@@ -25,7 +25,7 @@ def first_move(masks):
 
 
 @dataclass(frozen=True)
-class TableRule(GravityRule):
+class TableRule(Rule):
     """A gravity rule given by its move masks alone (subclasses define :meth:`move_masks`)."""
 
     def propose(self, ctx):

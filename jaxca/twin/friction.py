@@ -9,7 +9,7 @@ weights)::
 
     fire = sigmoid((E - tol) / tau)
 
-or, for the disordered rule (``disorder=True``, parameter ``disorder`` =
+or, for the disordered rule (``disordered=True``, parameter ``disorder`` =
 sigma instead of tau), the probability that the disordered threshold is
 exceeded (:func:`exceed_prob`, docs/relaxation.md section 10), so the
 temperature follows from sigma.
@@ -313,7 +313,7 @@ def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
 
 
 def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False,
-                          disorder=False):
+                          disordered=False):
     """One relaxed step of the friction rule: ``p -> p'`` (mass-exact to rounding).
 
     Args:
@@ -321,7 +321,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
       params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (traced
         scalars; tau in grain weights, > 0), or with ``disorder`` instead of
         ``tau`` the disorder width sigma.
-      disorder: static; the twin of the disordered rule
+      disordered: static; the twin of the disordered rule
         (:data:`jaxca.rules.FRICTION_DISORDER`): every slide test and the
         carried-stack gate become the probability that the disordered
         threshold is exceeded (:func:`exceed_prob`, :func:`gate_prob`), so
@@ -339,9 +339,9 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     """
     if p.ndim == 3:
         return _relaxed_friction_step3d(p, params, solid, k=k, step_thrust=step_thrust, detach_forces=detach_forces,
-                                        disorder=disorder)
+                                        disordered=disordered)
     mu_g, mu_f = params["mu_grain"], params["mu_floor"]
-    temp = params["disorder"] if disorder else params["tau"]
+    temp = params["disorder"] if disordered else params["tau"]
     mu_w = params.get("mu_wall", mu_f)
     nz, nx = p.shape
     sol = None if solid is None or not np.any(solid) else np.asarray(solid, bool)
@@ -362,7 +362,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     pushed_r = (f["carry_right"] > 0) | (push > 0)
     pushed_l = (f["carry_left"] > 0) | (push < 0)
     flip = lambda a: a[:, ::-1]
-    if disorder:
+    if disordered:
         bodies = lambda ex, res, pu, rest, load: _bodies_disordered(ex, res, pu, rest, load, temp)
     else:
         bodies = lambda ex, res, pu, rest, load: _bodies(ex, pu, rest, load, temp)
@@ -403,7 +403,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     # Carried stacks, bottom-up over rows.
     idle = jnp.maximum(p - grav_out - t_r - t_l, 0.0)
     free = jnp.maximum(free0 - head_in, 0.0)
-    gate = gate_prob(mu_g, f["contact_mu"], temp) if disorder else (mu_g >= f["contact_mu"]).astype(p.dtype)
+    gate = gate_prob(mu_g, f["contact_mu"], temp) if disordered else (mu_g >= f["contact_mu"]).astype(p.dtype)
 
     def row(carry, x):
         g_r, g_l = carry  # carriable right/left flux of the row below
@@ -477,7 +477,7 @@ def _survival(kill, link_prev):
     return _affine((1.0 - kill) * (1.0 - link_prev), (1.0 - kill) * link_prev)
 
 
-def _prefer_prob(diff, resist, temp, disorder):
+def _prefer_prob(diff, resist, temp, disordered):
     """P(a grain in an x-train and a y-train keeps x): the exact rule's step 4 (``score_x > score_y``) relaxed.
 
     ``diff = score_x - score_y`` (expected scores, grain weights).  Without
@@ -489,7 +489,7 @@ def _prefer_prob(diff, resist, temp, disorder):
     at ``diff = 0``, the exact rule's fair bit, and the hard comparison as
     the temperature goes to 0 (``w = 0``: sigma 0 or no resist).
     """
-    if not disorder:
+    if not disordered:
         return jax.nn.sigmoid(diff / temp)
     hard = jnp.where(diff > 0, 1.0, jnp.where(diff == 0, 0.5, 0.0)).astype(diff.dtype)
     w2 = 2.0 * jnp.expm1(temp * temp) * resist * resist
@@ -499,7 +499,7 @@ def _prefer_prob(diff, resist, temp, disorder):
 
 
 def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False,
-                             disorder=False):
+                             disordered=False):
     """One relaxed step of :data:`jaxca.rules.FRICTION3D` on a cubic lattice ``(nz, nx, ny)`` (mass-exact).
 
     The 2D twin's parts, taken to the two horizontal axes and the four
@@ -567,7 +567,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     the tilt test (the exact 3D rule has neither).
     """
     mu_g, mu_f = params["mu_grain"], params["mu_floor"]
-    temp = params["disorder"] if disorder else params["tau"]
+    temp = params["disorder"] if disordered else params["tau"]
     mu_w = params.get("mu_wall", mu_f)
     sol = None if solid is None or not np.any(solid) else np.asarray(solid, bool)
     sol_f = jnp.zeros_like(p) if sol is None else jnp.asarray(sol, p.dtype)
@@ -581,7 +581,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     pushes = f.push
     if step_thrust:
         pushes = pushes + f.at_rest[None] * _step_thrusts_rounded(p, sol)
-    if disorder:
+    if disordered:
         bodies = lambda ex, res, pu, rest, load: _bodies_disordered(ex, res, pu, rest, load, temp)
     else:
         bodies = lambda ex, res, pu, rest, load: _bodies(ex, pu, rest, load, temp)
@@ -632,7 +632,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     m_y = jnp.clip(member[2] + member[3], 0.0, 1.0)
     # 5. One direction: keep the axis the force points along (hard comparison of the expected scores).
     score = [jnp.abs(pushes[a]) + f.carry[2 * a] + f.carry[2 * a + 1] for a in (0, 1)]
-    prefer_x = _prefer_prob(score[0] - score[1], f.resist, temp, disorder)
+    prefer_x = _prefer_prob(score[0] - score[1], f.resist, temp, disordered)
     lose = jnp.stack([m_y * (1.0 - prefer_x)] * 2 + [m_x * prefer_x] * 2)
     kill = gm(lambda ks, lo: 1.0 - (1.0 - ks) * (1.0 - lo), kill_sq, V(lose))
     q = gm(lambda kk, lk: _survival(kk, prv(lk)), kill, link)
@@ -659,7 +659,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     # 8. Carried stacks, bottom-up over layers.
     idle = jnp.maximum(p - grav_out - jnp.sum(t_d, axis=0), 0.0)
     free = jnp.maximum(free0 - head_in, 0.0)
-    gate = gate_prob(mu_g, mu_cell, temp) if disorder else (mu_g >= mu_cell).astype(p.dtype)
+    gate = gate_prob(mu_g, mu_cell, temp) if disordered else (mu_g >= mu_cell).astype(p.dtype)
     lunit = [u[1:] for u in unit]  # the directions as layer offsets
 
     def layer(g, x):
@@ -696,17 +696,17 @@ def check_relaxable(scene):
 
 
 def relaxed_friction_run(scene, params, steps: int, *, checkpoint: bool = True, p0=None, detach_forces=False,
-                         disorder=False):
+                         disordered=False):
     """``steps`` relaxed friction steps from the scene's grains (``lax.scan``, checkpointed per step).
 
-    ``disorder`` (static): the twin of the disordered rule, sigma ``params["disorder"]``
+    ``disordered`` (static): the twin of the disordered rule, sigma ``params["disorder"]``
     (:func:`relaxed_friction_step`)."""
     check_relaxable(scene)
     solid = scene.solid  # an all-False mask compiles no wall term (see relaxed_friction_step)
     p = jnp.asarray(scene.init, jnp.result_type(params["mu_floor"], jnp.float32)) if p0 is None else p0
 
     def body(q, _):
-        return relaxed_friction_step(q, params, solid, detach_forces=detach_forces, disorder=disorder), None
+        return relaxed_friction_step(q, params, solid, detach_forces=detach_forces, disordered=disordered), None
 
     if checkpoint:
         body = jax.checkpoint(body)
