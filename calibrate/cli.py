@@ -20,7 +20,7 @@ from jaxca.cli import OneLineParser, _seed, run_main
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
-from jaxca.rules.friction import check_disorder
+from jaxca.coefficients import Friction, check_field
 
 
 def _common_flags(sp, out_help):
@@ -171,7 +171,7 @@ def run_landscape(args) -> dict:
     if args.out:
         prepare_dir(args.out)
     if truth is not None:
-        ev = crest_at([truth], seeds=256, seed=args.seed + 11)
+        ev = crest_at(Friction(**truth), seeds=256, seed=args.seed + 11)
         targets.append((f"synthetic, exact CA at mu* = ({mg}, {mf})",
                         Target(float(ev["width_mm"][0]), float(ev["height_mm"][0])), truth))
     grid = landscape.crest_grid(args.points, args.seeds, args.seed, progress=not args.quiet)
@@ -205,7 +205,7 @@ def _landscape_text(args, out) -> str:
 def run_gradcheck(args) -> dict:
     if not (np.isfinite(args.h) and 0 < args.h < 0.1):
         raise ValueError(f"h must be in (0, 0.1), got {args.h}")
-    check_disorder(args.disorder)
+    check_field("sigma", args.disorder)
     if args.disorder <= 0:
         raise ValueError(f"--disorder must be > 0 for the check (at 0 the crest is a staircase), got {args.disorder}")
     if args.batch < 2 or args.max_seeds < args.batch:
@@ -348,7 +348,7 @@ def run_fit(args) -> dict:
         if v is not None and not (np.isfinite(v) and 0 < v <= hi):
             raise ValueError(f"--{name.replace('_', '-')} must be in (0, {hi:g}], got {v}")
     if args.disorder is not None:
-        check_disorder(args.disorder)
+        check_field("sigma", args.disorder)
         if args.method not in ("newton", "grid", "cma"):
             raise ValueError(f"--disorder works with --method newton, grid or cma (the exact CA); the {args.method}"
                              " fit does not use the disordered twin yet")

@@ -1,16 +1,19 @@
 """The exact CA as the judge of every fit: crest of an ensemble at given mu.
 
 Every fitted mu is checked here, on the exact friction CA (never on a
-relaxed model).  Many mu values share one compiled run: mu is traced, so an
-evaluation of ``k`` candidate mu with ``s`` seeds each is one ensemble of
-``k s`` members with common random numbers (the same ``s`` keys for every
+relaxed model).  Many candidates share one compiled run: the coefficients
+are traced, so an evaluation of ``k`` candidates (one :class:`jaxca.Friction`
+with ``(k,)`` fields) with ``s`` seeds each is one ensemble of ``k s``
+members with common random numbers (the same ``s`` keys for every
 candidate).
 """
 from __future__ import annotations
 
+import numpy as np
+
 from jaxca import scenes
+from jaxca.coefficients import Friction
 from jaxca.rules import FRICTION, FRICTION3D, with_disorder
-from jaxca.paper import MEASURED_MU
 from jaxca.sweeps import ensemble_crests
 
 DIMS = (2, 3)
@@ -49,23 +52,23 @@ def rule_for(scene, disordered: bool = False):
     return with_disorder(rule) if disordered else rule
 
 
-def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False, stop_at_edge=False,
-             disorder=None):
-    """Exact crest for each of ``k`` parameter sets.
+def crest_at(candidates: Friction, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False,
+             stop_at_edge=False):
+    """Exact crest for each of ``k`` sets of friction coefficients, in one compiled ensemble.
 
     Args:
-      mus: list of dicts ``{name: value}`` (names of the friction rule;
-        missing ones take the measured values).
-      seeds: ensemble size per parameter set.
+      candidates: a :class:`jaxca.Friction` whose fields are ``(k,)`` arrays
+        or scalars shared by all ``k`` sets (:meth:`jaxca.Friction.stack`
+        makes one from a list); ``k = 1`` when every field is a scalar.  Any
+        ``sigma > 0`` runs the rule with quenched friction disorder
+        (:data:`jaxca.rules.FRICTION_DISORDER`), otherwise the paper's rule
+        (the two are the same bit for bit at sigma 0).
+      seeds: ensemble size per set.
       scene: 2D or 3D (default: the 2D :func:`default_scene`); a 3D scene
         runs :data:`jaxca.rules.FRICTION3D` and its width is the mean
         deposit diameter.
       stop_at_edge: members whose grains reach the domain's edge stop
         holding the run up (the searches score them as no fit).
-      disorder: ``None`` for the paper's rule, or the quenched friction
-        disorder sigma of every set (the disordered rule,
-        :data:`jaxca.rules.FRICTION_DISORDER`); a set's own ``"disorder"``
-        entry overrides it.
 
     Returns:
       dict of arrays over the k sets: ``width_mm``, ``height_mm`` (means),
@@ -73,10 +76,12 @@ def crest_at(mus, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=Fals
       (fraction), ``width_all``, ``height_all`` (``(k, seeds)`` per
       member), and ``steps``, ``wall_s``, ``members``.
     """
+    if not isinstance(candidates, Friction):
+        raise ValueError(f"candidates must be a jaxca.Friction (Friction.stack of a list), got"
+                         f" {type(candidates).__name__}")
+    candidates.check()
     scene = scene or default_scene()
-    disordered = disorder is not None or any("disorder" in m for m in mus)
-    rule = rule_for(scene, disordered)
-    base = dict(MEASURED_MU, disorder=0.0 if disorder is None else float(disorder))
-    params = {name: [float(m.get(name, base[name])) for m in mus] for name in rule.param_names}
-    return ensemble_crests(scene, rule, params, len(mus), seeds=seeds, seed=seed, max_steps=max_steps,
+    rule = rule_for(scene, bool(np.any(np.asarray(candidates.sigma) > 0)))
+    k = candidates.size() or 1
+    return ensemble_crests(scene, rule, {"friction": candidates}, k, seeds=seeds, seed=seed, max_steps=max_steps,
                            progress=progress, stop_at_edge=stop_at_edge)

@@ -15,7 +15,7 @@ from calibrate.fit.loops import BOUNDS
 from calibrate.loss import loss
 from calibrate.plots import plot_landscape
 from calibrate.targets import Target
-from jaxca.paper import MEASURED_MU
+from jaxca.coefficients import Friction
 
 
 def crest_grid(points=11, seeds=32, seed=0, scene=None, bounds=None, progress=False) -> dict:
@@ -24,8 +24,9 @@ def crest_grid(points=11, seeds=32, seed=0, scene=None, bounds=None, progress=Fa
         raise ValueError(f"need points >= 2 and seeds >= 1, got {points}, {seeds}")
     b = bounds or {n: BOUNDS[n] for n in ("mu_grain", "mu_floor")}
     axes = [np.linspace(*b["mu_grain"], points), np.linspace(*b["mu_floor"], points)]
-    cands = [dict(MEASURED_MU, mu_grain=float(g), mu_floor=float(f)) for g in axes[0] for f in axes[1]]
-    ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, progress=progress)
+    g, f = np.meshgrid(axes[0], axes[1], indexing="ij")
+    ev = crest_at(Friction(mu_grain=g.ravel(), mu_floor=f.ravel()), seeds=seeds, seed=seed, scene=scene,
+                  progress=progress)
     shape = (points, points)
     return {"names": ["mu_grain", "mu_floor"], "axes": [a.tolist() for a in axes], "seeds": seeds,
             "width_mm": ev["width_mm"].reshape(shape).tolist(), "height_mm": ev["height_mm"].reshape(shape).tolist(),

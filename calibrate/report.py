@@ -43,6 +43,7 @@ from calibrate.stability import run_suite
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
+from jaxca.coefficients import Friction
 from jaxca.paper import MEASURED_MU
 
 SMALL = small_scene()
@@ -64,9 +65,9 @@ def _timed(fn, *a, **k):
 def exact_sem(scene, mu, seeds_list, seed=0):
     rows = []
     for n in seeds_list:
-        crest_at([mu], seeds=n, seed=seed, scene=scene, max_steps=1)  # warm-up: compiles this ensemble size
+        crest_at(Friction.from_dict(mu), seeds=n, seed=seed, scene=scene, max_steps=1)  # warm-up: compiles this size
         t = time.perf_counter()
-        ev = crest_at([mu], seeds=n, seed=seed, scene=scene)  # returns numpy: blocked on the result
+        ev = crest_at(Friction.from_dict(mu), seeds=n, seed=seed, scene=scene)  # returns numpy: blocked on it
         wall = time.perf_counter() - t
         rows.append({"seeds": n, "width_mm": float(ev["width_mm"][0]), "width_sem": float(ev["width_sem"][0]),
                      "height_mm": float(ev["height_mm"][0]), "height_sem": float(ev["height_sem"][0]),
@@ -77,12 +78,12 @@ def exact_sem(scene, mu, seeds_list, seed=0):
 def relaxed_bias(scene, mu, taus, horizons, exact_ref):
     rows = []
     for T in horizons:
-        fwd = jax.jit(lambda th, T=T: jnp.stack(soft_crest_mm(relaxed_friction_run(scene, th, T))))
+        fwd = jax.jit(lambda fr, tau, T=T: jnp.stack(soft_crest_mm(relaxed_friction_run(scene, fr, T, tau=tau))))
+        fr = jax.tree.map(jnp.float32, Friction.from_dict(mu))
         for tau in taus:
-            th = {k: jnp.float32(v) for k, v in {**mu, "tau": tau}.items()}
-            c, t_eval = _timed(fwd, th)
+            c, t_eval = _timed(fwd, fr, jnp.float32(tau))
             # The gradient the fits use (shares its compilation with them).
-            _, t_grad = _timed(relaxed_gradient, scene, {**mu, "tau": tau}, steps=T)
+            _, t_grad = _timed(relaxed_gradient, scene, Friction.from_dict(mu), tau=tau, steps=T)
             w, h = (float(v) for v in c)
             rows.append({"tau": tau, "steps": T, "width_mm": w, "height_mm": h,
                          "bias_width_mm": w - exact_ref[0], "bias_height_mm": h - exact_ref[1],
@@ -92,16 +93,16 @@ def relaxed_bias(scene, mu, taus, horizons, exact_ref):
 
 
 def score_error(scene, mu, seeds_list, batches, fd_seeds, target, tau=0.05, steps=150, h=0.05):
-    ev = crest_at([{**mu, "mu_floor": mu["mu_floor"] - h}, {**mu, "mu_floor": mu["mu_floor"] + h}],
+    ev = crest_at(Friction.from_dict(mu).replace(mu_floor=[mu["mu_floor"] - h, mu["mu_floor"] + h]),
                   seeds=fd_seeds, scene=scene)
     fd = float((loss(ev["width_mm"][1], ev["height_mm"][1], target)
                 - loss(ev["width_mm"][0], ev["height_mm"][0], target)) / (2 * h))
     rows = []
     for n in seeds_list:
-        p = {**mu, "tau": tau}
-        score_gradient(scene, p, target=target, seeds=n, steps=steps)  # warm-up
+        p = Friction.from_dict(mu)
+        score_gradient(scene, p, tau=tau, target=target, seeds=n, steps=steps)  # warm-up
         t = time.perf_counter()
-        g = [score_gradient(scene, p, target=target, seeds=n, seed=100 + b, steps=steps)["grad"]["mu_floor"]
+        g = [score_gradient(scene, p, tau=tau, target=target, seeds=n, seed=100 + b, steps=steps)["grad"]["mu_floor"]
              for b in range(batches)]
         wall = (time.perf_counter() - t) / batches
         g = np.asarray(g)
@@ -124,7 +125,7 @@ def _curve(name, d, target, scene, small):
     """Exact crest error against cumulative wall time from a fit's JSON record."""
     rows = _rows(d)
     if name == "score":  # its trajectory holds the stochastic crest: measure the exact one at each iterate
-        ev = crest_at([dict(MEASURED_MU, **r.mu) for r in rows], seeds=8 if small else 32, seed=2, scene=scene)
+        ev = crest_at(Friction.stack([Friction(**r.mu) for r in rows]), seeds=8 if small else 32, seed=2, scene=scene)
         w, h = ev["width_mm"], ev["height_mm"]
     else:
         w, h = [r.width_mm for r in rows], [r.height_mm for r in rows]

@@ -20,6 +20,7 @@ from calibrate.targets import EXPERIMENT, Target
 from jaxca import metrics, scenes, simulate
 from jaxca.engine import ensemble_keys, resolve_params
 from jaxca.forces import force_pass
+from jaxca.coefficients import Friction, flat
 from jaxca.paper import MEASURED_MU
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
@@ -28,7 +29,7 @@ from jaxca.rules.friction import FRICTION3D_DISORDER, FRICTION_DISORDER, STOCHAS
 
 
 def _relaxed_case(tau, steps):
-    r = relaxed_gradient(_small(), {"tau": tau}, steps=steps)
+    r = relaxed_gradient(_small(), Friction(), tau=tau, steps=steps)
     finite = np.isfinite(list(r["grad"].values())).all() and np.isfinite(r["loss"])
     mass_ok = abs(r["mass"] - _small().init.sum()) < 1e-3
     return bool(finite and mass_ok), (f"loss {r['loss']:.4f}, grad {', '.join(f'{v:+.3g}' for v in r['grad'].values())},"
@@ -45,13 +46,15 @@ def case_tau_soft(quick):
 
 def case_mu_zero(quick):
     """Frictionless: the pile spreads until the domain guard flags it."""
-    r = simulate(_small(), FRICTION, seeds=4, params={"mu_grain": 0.0, "mu_floor": 0.0}, max_steps=3000)
+    r = simulate(_small(), FRICTION, seeds=4, params={"friction": Friction(mu_grain=0.0, mu_floor=0.0)},
+                 max_steps=3000)
     ok = bool(r.mass_conserved and r.edge_hit.all())
     return ok, f"edge_hit in {int(r.edge_hit.sum())}/4 runs, mass conserved {r.mass_conserved}, {r.steps} steps"
 
 
 def case_mu_tiny(quick):
-    r = simulate(_small(), FRICTION, seeds=4, params={"mu_grain": 1e-6, "mu_floor": 1e-6}, max_steps=3000)
+    r = simulate(_small(), FRICTION, seeds=4, params={"friction": Friction(mu_grain=1e-6, mu_floor=1e-6)},
+                 max_steps=3000)
     w = metrics.crest(r.occ)["width_mm"]["mean"]
     return bool(r.mass_conserved and np.isfinite(w)), f"width {w:.1f} mm, edge_hit {int(r.edge_hit.sum())}/4"
 
@@ -59,7 +62,7 @@ def case_mu_tiny(quick):
 def case_mu_huge(quick):
     """mu = 1e6: bit-identical to the Moore rule on the same keys."""
     keys = ensemble_keys(3, 8)
-    a = simulate(_small(), FRICTION, keys=keys, params={"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6})
+    a = simulate(_small(), FRICTION, keys=keys, params={"friction": Friction(1e6, 1e6, 1e6)})
     b = simulate(_small(), MOORE, keys=keys)
     same = bool((a.occ == b.occ).all())
     return same, f"identical to Moore on 8 seeds: {same}"
@@ -86,12 +89,13 @@ def case_long_run(quick):
     """A long horizon through the gradient, checkpointed: finite, with the compiled memory."""
     T = 500 if quick else 5000
     p = resolve_params(_small(), STOCHASTIC_FRICTION, {"tau": 0.5}, 1)
-    th = {k: v[0] for k, v in p.items()}
-    g = jax.jit(jax.grad(lambda th: soft_crest_mm(relaxed_friction_run(_small(), th, T))[0]))
+    th = jax.tree.map(lambda v: v[0], p)
+    g = jax.jit(jax.grad(lambda th: soft_crest_mm(relaxed_friction_run(_small(), th["friction"], T,
+                                                                       tau=th["tau"]))[0]))
     c = g.lower(th).compile()
     mem = c.memory_analysis().temp_size_in_bytes / 2**20
     out = c(th)
-    finite = bool(np.isfinite([float(v) for v in out.values()]).all())
+    finite = bool(np.isfinite([float(v) for v in flat(out).values()]).all())
     return finite, f"T = {T}: gradient finite {finite}, temporary memory {mem:.1f} MiB"
 
 
@@ -139,10 +143,12 @@ def case_bad_inputs(quick):
     the entry point)."""
     bad = []
     calls = [
-        (lambda: simulate(_small(), FRICTION, seeds=1, params={"mu_floor": float("nan")}), "mu_floor"),
-        (lambda: simulate(_small(), FRICTION, seeds=1, params={"mu_grain": -1.0}), "mu_grain"),
+        (lambda: simulate(_small(), FRICTION, seeds=1, params={"friction": Friction(mu_floor=float("nan"))}),
+         "mu_floor"),
+        (lambda: simulate(_small(), FRICTION, seeds=1, params={"friction": Friction(mu_grain=-1.0)}), "mu_grain"),
         (lambda: simulate(_small(), FRICTION, seeds=0), "seeds"),
-        (lambda: simulate(_small(), FRICTION, seeds=2, params={"mu_floor": [0.1, 0.2, 0.3]}), "mu_floor"),
+        (lambda: simulate(_small(), FRICTION, seeds=2, params={"friction": Friction(mu_floor=[0.1, 0.2, 0.3])}),
+         "mu_floor"),
         (lambda: simulate(_small(), FRICTION, seeds=1, init=np.zeros((3, 3), bool)), "init"),
     ]
     for fn, word in calls:
@@ -185,7 +191,8 @@ def _disorder_case(sigma, quick):
     ok, parts = True, []
     for dim, rule, n in runs:
         t0 = time.perf_counter()
-        r = simulate(_small(dim), rule, seeds=n, seed=1, params={"disorder": sigma}, max_steps=3000)
+        r = simulate(_small(dim), rule, seeds=n, seed=1, params={"friction": Friction(sigma=sigma)},
+                     max_steps=3000)
         wall = time.perf_counter() - t0
         w, h = (np.asarray(v, float) for v in metrics.crest_mm(r.occ, dim))
         finite = bool(np.isfinite(w).all() and np.isfinite(h).all())
@@ -211,7 +218,7 @@ def case_disorder_one(quick):
 
 
 def case_disorder_max(quick):
-    """sigma 3, the widest accepted (``MAX_DISORDER``): the known shortfall, measured, not hidden."""
+    """sigma 3, the widest accepted (``MAX_SIGMA``): the known shortfall, measured, not hidden."""
     return _disorder_case(3.0, quick)
 
 

@@ -3,6 +3,8 @@
 Modules follow the paper ("Analysis of granular flow by cellular automata"):
 
 * :mod:`jaxca.lattice` -- cells of 3.5 mm, units, neighbour reads;
+* :mod:`jaxca.coefficients` -- :class:`Friction`, the friction coefficients (Table 4) and the
+  disorder width, one pytree from the edge down to the rule;
 * :mod:`jaxca.rules` -- Table 1 (von Neumann), Table 2 (Moore), Section 4 (friction), and
   both on a cubic lattice (``MOORE3D``, ``FRICTION3D``);
 * :mod:`jaxca.forces` -- the force pass: loads N, pushes H, F = mu N (Section 4), written once
@@ -21,6 +23,7 @@ Modules follow the paper ("Analysis of granular flow by cellular automata"):
 * :mod:`jaxca.baseline` -- batched NumPy implementations, the bench's baselines;
 * :mod:`jaxca.bench` -- the benchmark harness (``python -m jaxca bench``).
 """
+from jaxca.coefficients import Friction
 from jaxca.engine import Result, State, ensemble_keys, make_step, simulate
 from jaxca.lattice import CELL_MM, cells_to_mm, mm_to_cells
 from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D, NEUMANN, RULES, get_rule
@@ -29,6 +32,6 @@ from jaxca.scenes import Scene, cylinder, hourglass
 __version__ = "0.1.0"
 
 __all__ = [
-    "CELL_MM", "FRICTION", "FRICTION3D", "MOORE", "MOORE3D", "NEUMANN", "RULES", "Result", "Scene", "State", "cells_to_mm", "cylinder",
+    "CELL_MM", "FRICTION", "FRICTION3D", "Friction", "MOORE", "MOORE3D", "NEUMANN", "RULES", "Result", "Scene", "State", "cells_to_mm", "cylinder",
     "ensemble_keys", "get_rule", "hourglass", "make_step", "mm_to_cells", "simulate",
 ]

@@ -45,6 +45,7 @@ import numpy as np
 
 from jaxca import baseline, engine, metrics, scenes
 from jaxca.engine import packed
+from jaxca.coefficients import Friction
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
@@ -189,10 +190,10 @@ def relaxed_case(cfg, say=print):
     """Relaxed friction model on the cylinder: forward and gradient cost per step."""
     scene = cylinder_scene()
     steps = cfg["relaxed_steps"]
-    theta = {**{k: jnp.float32(v) for k, v in MEASURED_MU.items()}, "tau": jnp.float32(0.5)}
+    theta = jax.tree.map(jnp.float32, Friction())
 
     def crest_loss(th):
-        return metrics.crest_loss(*soft_crest_mm(relaxed_friction_run(scene, th, steps)), CREST_MM)
+        return metrics.crest_loss(*soft_crest_mm(relaxed_friction_run(scene, th, steps, tau=0.5)), CREST_MM)
 
     fwd = jax.jit(crest_loss)
     grad = jax.jit(jax.value_and_grad(crest_loss))

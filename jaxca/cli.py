@@ -15,7 +15,8 @@ from jaxca.engine.memory import check_fits
 from jaxca.outputs import check_file, prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules import RULES, get_rule
-from jaxca.rules.friction import check_disorder, check_mu, with_disorder
+from jaxca.coefficients import FIELDS, Friction, check_mu_wall_read
+from jaxca.rules.friction import with_disorder
 from jaxca.tilt import onset_angle
 
 
@@ -134,12 +135,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parameter to sweep, repeatable (default: mu_floor=0.1:1.2:12 and mu_grain=0.3:1.5:13)")
     w.add_argument("--seeds", type=_pos_int, default=64, help="ensemble size per value")
     w.add_argument("--seed", type=_seed, default=0, help="base seed (the same keys for every value)")
-    w.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="fixed mu_grain")
-    w.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="fixed mu_floor")
-    w.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"], help="fixed mu_wall")
+    w.add_argument("--mu-grain", type=float, default=None, help=f"fixed mu_grain (default {MEASURED_MU['mu_grain']:g},"
+                   " Table 4)")
+    w.add_argument("--mu-floor", type=float, default=None, help=f"fixed mu_floor (default {MEASURED_MU['mu_floor']:g},"
+                   " Table 4)")
+    w.add_argument("--mu-wall", type=float, default=None, help="fixed mu_wall (the cylinder has no walls once the pipe"
+                   " is lifted, so the sweep refuses it)")
     w.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
                    help="fixed quenched friction disorder sigma (default: none, the paper's rule); sweep it with"
-                        " --param disorder=START:STOP:NUM")
+                        " --param sigma=START:STOP:NUM")
     w.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells")
     w.add_argument("--height-cells", type=_pos_int, default=14, help="cylinder block height, cells")
     w.add_argument("--max-steps", type=_nonneg_int, default=3000, help="step cap")
@@ -192,28 +196,27 @@ def run_sweep(args) -> dict:
     if args.plot:
         check_file(args.plot, ".png", "--plot")
     specs = [_parse_range(t) for t in (args.param or ["mu_floor=0.1:1.2:12", "mu_grain=0.3:1.5:13"])]
-    fixed = _mu(args)
+    friction = _friction(args)
     rule = get_rule("friction")
-    if args.disorder is not None or any(spec[0] == "disorder" for spec in specs):
+    if args.disorder is not None or any(spec[0] == "sigma" for spec in specs):
         rule = with_disorder(rule)
-        fixed["disorder"] = 0.0 if args.disorder is None else _disorder(args.disorder)
     scene = scenes.cylinder(args.width_cells, args.height_cells, margin=3 * args.height_cells)
+    if args.mu_wall is not None or any(spec[0] == "mu_wall" for spec in specs):
+        check_mu_wall_read(scene)
     for name, *_, n in specs:  # one compiled ensemble per sweep: refuse one that cannot fit, before any value is made
+        if name not in FIELDS:
+            raise ValueError(f"--param {name}: choose one of {', '.join(FIELDS)}")
         check_fits(scene.shape, rule, n * args.seeds, what=f"the sweep of {name} ({n:,} values x {args.seeds} seeds)")
+    for spec in specs:  # every value checked before the first sweep runs
+        friction.replace(**{spec[0]: _values(spec)}).check()
     results = []
     for spec in specs:
         name, values = spec[0], _values(spec)
-        if name not in rule.param_names:
-            raise ValueError(f"unknown parameter {name!r}; choose from {rule.param_names}")
-        if name == "mu_wall" and not scene.has_solid:
-            raise ValueError("mu_wall has no effect on the cylinder: it has no walls once the pipe is lifted")
-        rule.check_param(name, values)
         if not args.quiet:
             print(f"sweeping {name} over {len(values)} values x {args.seeds} seeds", file=sys.stderr)
-        results.append(sweep(scene, rule, name, values, seeds=args.seeds, seed=args.seed,
-                             fixed={k: v for k, v in fixed.items() if k != name}, max_steps=args.max_steps,
-                             progress=not args.quiet))
-    out = {"scene": "cylinder", "rule": rule.name, "fixed": fixed, "sweeps": results}
+        results.append(sweep(scene, rule, name, values, seeds=args.seeds, seed=args.seed, friction=friction,
+                             max_steps=args.max_steps, progress=not args.quiet))
+    out = {"scene": "cylinder", "rule": rule.name, "fixed": friction.as_dict(), "sweeps": results}
     if args.plot:
         plot_sweeps(results, args.plot, measured={k: MEASURED_MU[k] for k in ("mu_grain", "mu_floor")})
         out["plot"] = args.plot
@@ -278,20 +281,16 @@ def _make_scene(args):
     return scenes.hourglass()
 
 
-def _disorder(sigma) -> float:
-    """``--disorder`` checked: finite and in [0, MAX_DISORDER] (one-line error)."""
+def _friction(args) -> Friction:
+    """The :class:`jaxca.Friction` of the command line, checked once: Table 4 where a flag is not given."""
+    given = {n: getattr(args, n) for n in ("mu_grain", "mu_floor", "mu_wall") if getattr(args, n) is not None}
+    if args.disorder is not None:
+        given["sigma"] = args.disorder
     try:
-        check_disorder(sigma)
-    except ValueError as e:
-        raise ValueError(f"--{e}") from None
-    return float(sigma)
-
-
-def _mu(args) -> dict:
-    mu = {k: MEASURED_MU[k] if getattr(args, k) is None else getattr(args, k) for k in ("mu_grain", "mu_floor", "mu_wall")}
-    for k, v in mu.items():
-        check_mu(k.replace("_", "-"), v)
-    return mu
+        return Friction(**given).check()
+    except ValueError as e:  # name the flag, not the field
+        flag = {"mu_grain": "--mu-grain", "mu_floor": "--mu-floor", "mu_wall": "--mu-wall", "sigma": "--disorder"}
+        raise ValueError(next((str(e).replace(n, f, 1) for n, f in flag.items() if str(e).startswith(n)), str(e)))
 
 
 def run_tilt(args) -> dict:
@@ -300,7 +299,7 @@ def run_tilt(args) -> dict:
     t0 = time.perf_counter()
     substrate = args.tilt_substrate or "floor"
     layers = args.tilt_layers or 1
-    out = onset_angle(get_rule("friction"), _mu(args), substrate=substrate, layers=layers)
+    out = onset_angle(get_rule("friction"), _friction(args), substrate=substrate, layers=layers)
     return {"scene": "tilt", "rule": "friction", "substrate": substrate, "layers": layers,
             "onset_angle_deg": out["onset_deg"], "atan_mu_deg": out["atan_mu_deg"], "mu": out["mu"],
             "resolution_deg": out["resolution_deg"], "wall_s": time.perf_counter() - t0}
@@ -318,16 +317,13 @@ def run_simulate(args) -> dict:
     args.max_steps = 2000 if args.max_steps is None else args.max_steps
     args.backend = args.backend or "dense"
     scene = _make_scene(args)
-    if args.mu_wall is not None and not scene.has_solid:
-        raise ValueError(f"--mu-wall has no effect on the {args.scene} scene: it has no walls"
-                         + (" (the pipe's walls exist only with --lift-speed)" if args.scene == "cylinder" else ""))
+    if args.mu_wall is not None:
+        check_mu_wall_read(scene)
     rule = get_rule({"moore": "moore3d", "friction": "friction3d"}.get(args.rule, args.rule)
                     if scene.ndim == 3 else args.rule)
     if args.disorder is not None:
         rule = with_disorder(rule)
-    params = _mu(args) if "mu_grain" in rule.param_names else None
-    if args.disorder is not None:
-        params["disorder"] = _disorder(args.disorder)
+    params = {"friction": _friction(args)} if "friction" in rule.param_names else None
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
                    params=params, progress=not args.quiet, backend=args.backend)
@@ -349,7 +345,7 @@ def run_simulate(args) -> dict:
         "mass_conserved": res.mass_conserved,
         "edge_hit": bool(res.edge_hit.any()),
         "edge_hit_fraction": float(res.edge_hit.mean()),
-        "params": {k: float(v[0]) for k, v in res.params.items()},
+        "params": _params_json(res.params),
         "wall_s": wall,
     }
     if scene.name == "hourglass":
@@ -372,6 +368,14 @@ def run_simulate(args) -> dict:
         target = CREST_MM if scene.name.startswith("cylinder") else None  # the rice crest (Table 3)
         animate(frames, args.animate, scene=scene, title=f"{scene.name}, {rule.name}", target=target)
         out["animation"] = {"path": args.animate, "frames": len(frames)}
+    return out
+
+
+def _params_json(params) -> dict:
+    """A run's traced parameters as flat JSON, the friction fields by name (member 0's values)."""
+    out = {}
+    for k, v in params.items():
+        out.update(v.at(0).as_dict() if isinstance(v, Friction) else {k: float(v[0])})
     return out
 
 

@@ -6,10 +6,12 @@ the swept parameter is traced.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxca import metrics
+from jaxca.coefficients import FIELDS, Friction
 from jaxca.engine import ensemble_keys, simulate
 from jaxca.paper import CREST_MM, SIM_I_MM, SIM_II_MM
 
@@ -19,8 +21,10 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
     """Crest statistics of ``k`` parameter sets in one compiled ensemble.
 
     Args:
-      params: ``{name: (k,) values or a scalar}``; every set runs on the same
-        ``seeds`` keys (common random numbers).
+      params: ``{name: (k,) values or a scalar}`` (the friction rule's
+        ``friction`` a :class:`jaxca.Friction` whose fields are ``(k,)`` or
+        scalars); every set runs on the same ``seeds`` keys (common random
+        numbers).
 
     Returns:
       numpy arrays over the k sets: ``width_mm``, ``height_mm`` (means of
@@ -35,7 +39,7 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
     if k < 1:
         raise ValueError("no parameter sets to evaluate")
     keys = jnp.tile(ensemble_keys(seed, seeds), k)
-    per_member = {n: np.repeat(np.broadcast_to(np.asarray(v, np.float32), (k,)), seeds) for n, v in params.items()}
+    per_member = jax.tree.map(lambda v: np.repeat(np.broadcast_to(np.asarray(v, np.float32), (k,)), seeds), params)
     res = simulate(scene, rule, keys=keys, params=per_member, max_steps=max_steps, progress=progress,
                    stop_at_edge=stop_at_edge)
     occ = res.occ if scene.ndim == 3 else metrics.crop(res.occ, scene.region)
@@ -51,18 +55,29 @@ def ensemble_crests(scene, rule, params, k, *, seeds=64, seed=0, max_steps=3000,
     }
 
 
-def sweep(scene, rule, name, values, *, seeds=64, seed=0, fixed=None, max_steps=3000, progress=False) -> dict:
+def sweep(scene, rule, name, values, *, seeds=64, seed=0, friction=None, fixed=None, max_steps=3000,
+          progress=False) -> dict:
     """Run ``rule`` on ``scene`` for every value of parameter ``name``.
 
-    Returns a dict with ``param``, ``values`` and, per value, ``width_mm`` and
-    ``height_mm`` (``mean``, ``sem`` lists), ``edge_hit_fraction``,
-    ``settled_fraction``; plus ``steps`` and ``wall_s``.
+    ``name`` is a field of :class:`jaxca.Friction` (``mu_grain``,
+    ``mu_floor``, ``mu_wall``, ``sigma``: the others stay at ``friction``,
+    default Table 4) or another traced parameter of the scene or rule (the
+    others at ``fixed``).  Returns a dict with ``param``, ``values`` and, per
+    value, ``width_mm`` and ``height_mm`` (``mean``, ``sem`` lists),
+    ``edge_hit_fraction``, ``settled_fraction``; plus ``steps`` and ``wall_s``.
     """
     values = np.asarray(values, np.float32).ravel()
     if values.size == 0:
         raise ValueError("a sweep needs at least one value")
-    ev = ensemble_crests(scene, rule, {**(fixed or {}), name: values}, values.size, seeds=seeds, seed=seed,
-                         max_steps=max_steps, progress=progress)
+    params = dict(fixed or {})
+    if name in FIELDS:
+        params["friction"] = (friction or Friction()).replace(**{name: values})
+    else:
+        params[name] = values
+        if friction is not None:
+            params["friction"] = friction
+    ev = ensemble_crests(scene, rule, params, values.size, seeds=seeds, seed=seed, max_steps=max_steps,
+                         progress=progress)
     return {
         "param": name,
         "values": values.tolist(),

@@ -18,15 +18,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca import scenes
+from jaxca.coefficients import Friction
 from jaxca.engine import ensemble_keys, simulate
 
 
-def onset_angle(rule, mu: dict, *, substrate="floor", layers=1, length=20, step_deg=0.05, max_deg=80.0):
+def onset_angle(rule, friction: Friction, *, substrate="floor", layers=1, length=20, step_deg=0.05, max_deg=80.0):
     """Smallest tilt (degrees) at which the layer slides within one step.
 
     Args:
       rule: the friction rule.
-      mu: ``{"mu_grain", "mu_floor", "mu_wall"}`` values (scalars).
+      friction: the coefficients (scalars; a :class:`jaxca.Friction`).
       substrate, layers, length: see :func:`jaxca.scenes.tilt`.
       step_deg: resolution of the angle grid.
 
@@ -37,8 +38,8 @@ def onset_angle(rule, mu: dict, *, substrate="floor", layers=1, length=20, step_
     scene = scenes.tilt(length=length, layers=layers, substrate=substrate)
     angles = np.arange(0.0, max_deg + step_deg / 2, step_deg, dtype=np.float32)
     keys = jnp.repeat(ensemble_keys(0, 1), angles.size, axis=0)
-    res = simulate(scene, rule, keys=keys, params={**mu, "tilt_deg": angles}, max_steps=1)
+    res = simulate(scene, rule, keys=keys, params={"friction": friction, "tilt_deg": angles}, max_steps=1)
     moved = np.any(res.occ != scene.init, axis=(1, 2))
-    m = float(mu["mu_floor" if substrate == "floor" else "mu_grain"])
+    m = float(friction.mu_floor if substrate == "floor" else friction.mu_grain)
     onset = float(angles[np.argmax(moved)]) if moved.any() else None
     return {"onset_deg": onset, "resolution_deg": step_deg, "atan_mu_deg": float(np.degrees(np.arctan(m))), "mu": m}

@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Image, display
 
-from jaxca import CELL_MM, FRICTION, MOORE, NEUMANN, metrics, scenes, simulate
+from jaxca import CELL_MM, FRICTION, MOORE, NEUMANN, Friction, metrics, scenes, simulate
 
 ROOT = os.path.abspath("..")  # the repository root (notebooks run from notebooks/)
 %matplotlib inline'''
@@ -148,7 +148,7 @@ angle of the first slide, against atan(mu)."""),
 from jaxca.tilt import onset_angle
 
 for mu in (0.43, 0.9):
-    out = onset_angle(FRICTION, {"mu_grain": 0.9, "mu_floor": mu, "mu_wall": 0.43}, substrate="floor")
+    out = onset_angle(FRICTION, Friction(mu_floor=mu), substrate="floor")
     print(f"mu_floor {mu}: onset {out['onset_deg']:.2f} deg, atan(mu) {out['atan_mu_deg']:.2f} deg")'''),
     md("""
 ## Crest against mu
@@ -253,7 +253,7 @@ scene = scenes.cylinder(21, 14, margin=42) if FULL else scenes.cylinder(11, 8, m
 g = np.linspace(0.4, 1.2, 3)
 fl = np.linspace(0.2, 0.8, 3)
 G, F = np.meshgrid(g, fl, indexing="ij")
-ev = ensemble_crests(scene, FRICTION, {"mu_grain": G.ravel(), "mu_floor": F.ravel(), "mu_wall": 0.43}, G.size,
+ev = ensemble_crests(scene, FRICTION, {"friction": Friction(mu_grain=G.ravel(), mu_floor=F.ravel())}, G.size,
                      seeds=32 if FULL else 8)
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
 for ax, key in zip(axes, ("width_mm", "height_mm")):
@@ -293,6 +293,7 @@ the exact CA at a known mu, so you can see whether the range holds the truth;
     code('''
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import DISORDER, grid_fit, newton_fit
+from calibrate.fit.loops import as_friction
 from calibrate.fit.uncertainty import range_text
 from calibrate.plots import plot_fit
 from calibrate.targets import EXPERIMENT, Target
@@ -302,7 +303,7 @@ if FULL:
 else:
     scene = small_scene(3)
     truth = {"mu_grain": 0.62, "mu_floor": 0.43}
-    made = crest_at([truth], seeds=64, seed=99, scene=scene, disorder=DISORDER)
+    made = crest_at(Friction(**truth, sigma=DISORDER), seeds=64, seed=99, scene=scene)
     target = Target(float(made["width_mm"][0]), float(made["height_mm"][0]))
 print(f"scene {scene.shape}, {scene.n_grains} grains; target {target.width_mm:.2f} x {target.height_mm:.2f} mm;"
       f" truth {truth}; sigma {DISORDER}")'''),
@@ -332,7 +333,7 @@ g = r.uncertainty["mu_grain"]
 if g["low"] is None:  # no mu keeps the crest within one cell: profile around the fit instead
     g = dict(g, low=r.mu["mu_grain"], high=r.mu["mu_grain"])
 xs = np.linspace(max(0.1, g["low"] - 0.1), min(1.5, g["high"] + 0.1), 7)
-prof = crest_at([dict(r.mu, mu_grain=float(x)) for x in xs], seeds=32 if FULL else 16, seed=5, scene=scene)
+prof = crest_at(as_friction([r.mu]).replace(mu_grain=xs), seeds=32 if FULL else 16, seed=5, scene=scene)
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
 for ax, q, t in zip(axes, ("width", "height"), (target.width_mm, target.height_mm)):
     ax.errorbar(xs, prof[f"{q}_mm"], yerr=2 * prof[f"{q}_sem"], fmt="o-", ms=3, label="exact CA (+-2 sem)")
@@ -443,7 +444,7 @@ from jaxca.rules import FRICTION3D, MOORE3D
 scene = scenes.cylinder3d(margin=17) if FULL else scenes.cylinder3d(diameter=9, height=6, margin=8)
 seeds = 64 if FULL else 8
 heaps = {rule.name: simulate(scene, rule, seeds=seeds, seed=0,
-                             params={"mu_grain": 0.5} if rule is FRICTION3D else None)
+                             params={"friction": Friction(mu_grain=0.5)} if rule is FRICTION3D else None)
          for rule in (MOORE3D, FRICTION3D)}
 for name, r in heaps.items():
     c = metrics.crest3d(r.occ)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from calibrate.judge import small_scene
-from jaxca import baseline, engine, scenes
+from jaxca import Friction, baseline, engine, scenes
 from jaxca.rules import FRICTION
 
 
@@ -21,11 +21,12 @@ def test_numpy_friction_step_equals_jax_bit_for_bit(scene):
     keys = engine.ensemble_keys(3, b)
     mus = {"mu_grain": np.linspace(0.3, 1.2, b), "mu_floor": np.linspace(0.8, 0.1, b), "mu_wall": np.linspace(0, 1, b)}
     mus = {k: v.astype(np.float32) for k, v in mus.items()}
+    params = {"friction": Friction(**mus, sigma=np.zeros(b, np.float32))}
     occ = np.broadcast_to(scene.init, (b, *scene.shape)).copy()
     moving = 0
     solid = scene.solid if scene.solid.any() else None
     for t in range(60):
-        new = np.asarray(step(engine.State(jnp.asarray(occ), jnp.int32(t)), keys, mus).occ)
+        new = np.asarray(step(engine.State(jnp.asarray(occ), jnp.int32(t)), keys, params).occ)
         bits = np.moveaxis(np.asarray(planes(keys, jnp.int32(t))), 1, 0)
         ref = baseline.friction_step(occ, solid, bits, mus["mu_grain"], mus["mu_floor"], mus["mu_wall"], layout)
         np.testing.assert_array_equal(new, ref, err_msg=f"step {t}")
@@ -84,7 +85,7 @@ def _friction3d_runs(scene, mus, seed, steps, until_settled):
     # Committed to the device as simulate places them, so this test and simulate share one compilation.
     dev = jax.devices()[0]
     keys = jax.device_put(engine.ensemble_keys(seed, b), dev)
-    params = jax.device_put(engine.resolve_params(scene, FRICTION3D, mus, b), dev)
+    params = jax.device_put(engine.resolve_params(scene, FRICTION3D, {"friction": Friction(**mus)}, b), dev)
     solid = scene.solid if scene.solid.any() else None
     occ = np.broadcast_to(scene.init, (b, *scene.shape)).copy()
     _, last_move, edge_hit = engine.start_carry(b)

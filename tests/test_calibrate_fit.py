@@ -8,6 +8,7 @@ from calibrate.judge import crest_at, small_scene
 from calibrate.fit import grid_fit
 from calibrate.loss import loss
 from calibrate.targets import Target
+from jaxca import Friction
 
 SMALL = small_scene()
 
@@ -19,14 +20,14 @@ def test_loss_is_zero_at_target_and_weighted():
 
 
 def test_crest_at_uses_common_random_numbers():
-    a = crest_at([{"mu_floor": 0.3}, {"mu_floor": 0.3}], seeds=4, scene=SMALL)
+    a = crest_at(Friction(mu_floor=[0.3, 0.3]), seeds=4, scene=SMALL)
     assert a["width_mm"][0] == a["width_mm"][1] and a["members"] == 8
 
 
 @pytest.mark.slow
 def test_synthetic_recovery_within_one_cell():
     """Target made by the exact CA at mu* = (0.7, 0.35); the fit must land within a cell of it."""
-    truth = crest_at([{"mu_grain": 0.7, "mu_floor": 0.35}], seeds=64, seed=7, scene=SMALL)
+    truth = crest_at(Friction(mu_grain=0.7, mu_floor=0.35), seeds=64, seed=7, scene=SMALL)
     target = Target(float(truth["width_mm"][0]), float(truth["height_mm"][0]))
     res = grid_fit(target, start={"mu_grain": 0.9, "mu_floor": 0.6}, points=5, rounds=4, seeds=16,
                    validate_seeds=64, scene=SMALL, progress=False)
@@ -120,7 +121,7 @@ def test_cma_baseline_explores_and_beats_its_start():
     target = Target(150.0, 30.0, 1.0, 0.0)  # far wider than the small pile at the measured mu
     r = cma_fit(target, names=("mu_floor",), iters=3, popsize=4, seeds=8, validate_seeds=16, scene=SMALL,
                 progress=False)
-    start = crest_at([{}], seeds=8, scene=SMALL)
+    start = crest_at(Friction(), seeds=8, scene=SMALL)
     assert r.loss_history[-1] < loss(start["width_mm"][0], start["height_mm"][0], target)
     assert r.mu["mu_floor"] < 0.43 and r.simulator_calls == 4 and r.exact["seeds"] == 16
 

@@ -136,12 +136,12 @@ def test_animation_written_and_ends_where_member_0_ends(tmp_path, capsys):
 def test_trajectory_is_member_0_of_the_ensemble():
     import numpy as np
 
-    from jaxca import FRICTION, scenes, simulate
+    from jaxca import FRICTION, Friction, scenes, simulate
     from jaxca.engine import trajectory
 
     sc = scenes.cylinder(9, 6, margin=10)
-    frames = trajectory(sc, FRICTION, seed=3, member=1, params={"mu_floor": 0.3})
-    res = simulate(sc, FRICTION, seeds=2, seed=3, params={"mu_floor": 0.3})
+    frames = trajectory(sc, FRICTION, seed=3, member=1, params={"friction": Friction(mu_floor=0.3)})
+    res = simulate(sc, FRICTION, seeds=2, seed=3, params={"friction": Friction(mu_floor=0.3)})
     assert np.array_equal(frames[-1], res.occ[1]) and np.array_equal(frames[0], sc.init)
     assert all(f.sum() == sc.n_grains for f in frames)
 

@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca import engine, scenes
+from jaxca.coefficients import FIELDS, Friction
 from jaxca.engine import packed
 from jaxca.rules import FRICTION, MOORE
 
@@ -21,7 +22,7 @@ def _walk(jaxpr):
 
 def _step_jaxpr(scene, rule, params=None):
     step = engine.make_step(scene, rule)
-    p = {k: jnp.float32(v) for k, v in (params or {}).items()}
+    p = jax.tree.map(jnp.float32, params or {})
     state = engine.State(jnp.asarray(scene.init), jnp.int32(0))
     return jax.make_jaxpr(lambda s, p: step(s, jax.random.key(0), p))(state, p)
 
@@ -35,7 +36,7 @@ def _count(closed):
 
 
 OPEN = scenes.cylinder(7, 6, margin=8)
-MU = {"mu_grain": 0.9, "mu_floor": 0.43, "mu_wall": 0.43}
+MU = {"friction": Friction()}
 
 
 def test_gravity_rule_compiles_no_force_pass():
@@ -57,7 +58,7 @@ def test_scene_without_walls_compiles_no_wall_terms():
     assert _count(_step_jaxpr(OPEN, MOORE)) < _count(_step_jaxpr(scenes.hourglass(), MOORE))
     # mu_wall is an input of the open scene's step that no equation reads.
     closed = _step_jaxpr(OPEN, FRICTION, MU)
-    names = sorted(MU)
+    names = FIELDS  # the step's last inputs: the Friction's fields, in order
     mu_wall_var = closed.jaxpr.invars[-len(names) + names.index("mu_wall")]
     used = {id(v) for e in _walk(closed.jaxpr) for v in e.invars}
     assert id(mu_wall_var) not in used

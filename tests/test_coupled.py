@@ -9,6 +9,7 @@ import pytest
 from calibrate.estimators.coupled import _estimator, _runs, coupled_gradient
 from calibrate.estimators.score import stochastic_rule_for
 from calibrate.judge import small_scene
+from jaxca import Friction
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.metrics import crest_mm
 
@@ -20,8 +21,14 @@ POINT = {"mu_floor": 0.25, "tau": 0.1}  # mu_grain 0.9: the crest moves with mu_
 SEEDS = 256
 
 
+def _split(params):
+    """A flat ``{mu_..., tau}`` point as the estimator's arguments: ``(Friction, tau)``."""
+    return Friction(**{k: v for k, v in params.items() if k != "tau"}), params["tau"]
+
+
 def _theta(params):
-    return {k: v[0] for k, v in resolve_params(SCENE, RULE, params, 1).items()}
+    friction, tau = _split(params)
+    return jax.tree.map(lambda v: v[0], resolve_params(SCENE, RULE, {"friction": friction, "tau": tau}, 1))
 
 
 @functools.cache
@@ -46,7 +53,7 @@ def _run(theta, keys, extra=None):
 
 @pytest.fixture(scope="module")
 def estimate():
-    return coupled_gradient(SCENE, POINT, seeds=SEEDS, steps=STEPS, names=NAMES)
+    return coupled_gradient(SCENE, *_split(POINT), seeds=SEEDS, steps=STEPS, names=NAMES)
 
 
 @pytest.mark.slow  # the estimator fixture compiles for about 40 s (the default tier's budget)
@@ -113,7 +120,7 @@ def test_unbiased_against_common_random_number_differences(estimate, name, h):
 
 @pytest.mark.slow  # uses the 40-second estimator fixture
 def test_finite_and_no_recompile_when_mu_changes(estimate):
-    other = coupled_gradient(SCENE, {"mu_grain": 0.7, "mu_floor": 0.35, "tau": 0.15}, seeds=SEEDS, steps=STEPS,
+    other = coupled_gradient(SCENE, Friction(mu_grain=0.7, mu_floor=0.35), tau=0.15, seeds=SEEDS, steps=STEPS,
                              names=NAMES, seed=5)
     assert _estimator(SCENE, STEPS, NAMES)._cache_size() == 1
     for r in (estimate, other):
@@ -126,6 +133,6 @@ def test_finite_and_no_recompile_when_mu_changes(estimate):
         assert set(r["grad"]) == set(NAMES) and set(r["dcrest"]) == {"width_mm", "height_mm"}
     assert other["dcrest"]["width_mm"] != estimate["dcrest"]["width_mm"]
     with pytest.raises(ValueError, match="seeds"):
-        coupled_gradient(SCENE, POINT, seeds=1)
+        coupled_gradient(SCENE, *_split(POINT), seeds=1)
     with pytest.raises(ValueError, match="names"):
-        coupled_gradient(SCENE, POINT, names=("lift",))
+        coupled_gradient(SCENE, *_split(POINT), names=("lift",))

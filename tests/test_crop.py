@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxca.engine.ensemble as ensemble
-from jaxca import scenes
+from jaxca import Friction, scenes
 from jaxca.engine import settle, simulate
 from jaxca.rules import FRICTION, FRICTION3D_DISORDER, FRICTION_DISORDER, MOORE
 from jaxca.rules.friction import STOCHASTIC_FRICTION
@@ -53,7 +53,7 @@ slow = pytest.mark.slow  # the friction rules' runners take seconds each to comp
     (TALL, MOORE, None, False),
     (LIFTED, MOORE, None, True),
     pytest.param(TALL, FRICTION, None, False, marks=slow),
-    pytest.param(TALL, FRICTION_DISORDER, {"disorder": 0.3, "mu_grain": 0.5}, False, marks=slow),
+    pytest.param(TALL, FRICTION_DISORDER, {"friction": Friction(mu_grain=0.5, sigma=0.3)}, False, marks=slow),
     pytest.param(TALL, STOCHASTIC_FRICTION, {"tau": 0.05}, False, marks=slow),
     pytest.param(LIFTED, FRICTION, None, True, marks=slow),
 ], ids=["moore", "moore-lifted-pipe-stop-at-edge", "friction", "disorder", "stochastic",
@@ -111,7 +111,7 @@ def test_lower_scene():
 def test_crop_is_exact_3d(heights):
     """A small 3D pipe (its Moore cone stays too high to crop; the friction rule's pile sinks to 4 layers)."""
     scene = scenes.cylinder3d(diameter=7, height=9, margin=6)
-    rule, params = FRICTION3D_DISORDER, {"disorder": 0.2, "mu_grain": 0.47, "mu_floor": 0.72}
+    rule, params = FRICTION3D_DISORDER, {"friction": Friction(mu_grain=0.47, mu_floor=0.72, sigma=0.2)}
     a = simulate(scene, rule, seeds=4, seed=3, params=params)
     b = simulate(scene, rule, seeds=4, seed=3, params=params, crop=False)
     assert len(heights[0]) > 1 and heights[1] == [9], heights
@@ -125,7 +125,7 @@ def test_crop_is_exact_on_the_main_jobs_scene(recorded):
 
     scene = default_scene(3)
     rule = rule_for(scene, disordered=True)
-    p = {"mu_grain": 0.4718, "mu_floor": 0.7183, "disorder": 0.2}
+    p = {"friction": Friction(mu_grain=0.4718, mu_floor=0.7183, sigma=0.2)}
     a = simulate(scene, rule, seeds=4, seed=1, params=p)
     b = simulate(scene, rule, seeds=4, seed=1, params=p, crop=False)
     assert recorded[0][0] == 14 and len(recorded[0]) > 1 and recorded[1] == [14], recorded

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from calibrate.judge import crest_at, small_scene
-from jaxca import engine, scenes, simulate
+from jaxca import Friction, engine, scenes, simulate
 from jaxca.cli import main
 from jaxca.engine.step import State, make_step, site_bits
 from jaxca.lattice import CELL_MM
@@ -15,7 +15,7 @@ from jaxca.rules import FRICTION, FRICTION3D, FRICTION3D_DISORDER, FRICTION_DISO
 from jaxca.rules.friction import disorder_factor
 
 SMALL = small_scene()
-LOW = {"mu_grain": 0.5, "mu_floor": 0.3, "mu_wall": 0.4}  # low enough that trains and carried stacks occur
+LOW = Friction(0.5, 0.3, 0.4)  # low enough that trains and carried stacks occur
 
 
 @pytest.mark.parametrize("scene,plain,disordered", [
@@ -24,13 +24,13 @@ LOW = {"mu_grain": 0.5, "mu_floor": 0.3, "mu_wall": 0.4}  # low enough that trai
     pytest.param(small_scene(3), FRICTION3D, FRICTION3D_DISORDER, marks=pytest.mark.slow),
 ])
 def test_sigma_zero_is_the_paper_rule_bit_for_bit(scene, plain, disordered):
-    a = simulate(scene, plain, seeds=6, seed=2, params=LOW, max_steps=600)
-    b = simulate(scene, disordered, seeds=6, seed=2, params=dict(LOW, disorder=0.0), max_steps=600)
+    a = simulate(scene, plain, seeds=6, seed=2, params={"friction": LOW}, max_steps=600)
+    b = simulate(scene, disordered, seeds=6, seed=2, params={"friction": LOW.replace(sigma=0.0)}, max_steps=600)
     np.testing.assert_array_equal(a.occ, b.occ)
     np.testing.assert_array_equal(a.settle_step, b.settle_step)
     assert a.steps == b.steps and a.all_settled
     # ... and a non-zero sigma does change the outcome (the field is really applied).
-    c = simulate(scene, disordered, seeds=6, seed=2, params=dict(LOW, disorder=0.3), max_steps=600)
+    c = simulate(scene, disordered, seeds=6, seed=2, params={"friction": LOW.replace(sigma=0.3)}, max_steps=600)
     assert not np.array_equal(a.occ, c.occ) and c.mass_conserved
 
 
@@ -60,7 +60,7 @@ def test_the_disorder_is_quenched_per_member_and_site():
     """The contact mu a step uses is mu times the member's factor field, the same at every step."""
     scene, sigma = SMALL, 0.4
     step = jax.jit(make_step(scene, FRICTION_DISORDER, with_aux=True))
-    params = {k: jnp.float32(v) for k, v in dict(LOW, disorder=sigma).items()}
+    params = {"friction": jax.tree.map(jnp.float32, LOW.replace(sigma=sigma))}
     key = engine.ensemble_keys(5, 2)[1]
     want = np.asarray(disorder_factor(site_bits(key, scene.shape), sigma))
     state = State(jnp.asarray(scene.init), jnp.int32(0))
@@ -72,8 +72,8 @@ def test_the_disorder_is_quenched_per_member_and_site():
         on_floor = occ.copy()
         on_floor[1:] = False
         cmu = np.asarray(aux[-2])
-        np.testing.assert_allclose(cmu[on_grain], (LOW["mu_grain"] * want)[on_grain], rtol=1e-6)
-        np.testing.assert_allclose(cmu[on_floor], (LOW["mu_floor"] * want)[on_floor], rtol=1e-6)
+        np.testing.assert_allclose(cmu[on_grain], (LOW.mu_grain * want)[on_grain], rtol=1e-6)
+        np.testing.assert_allclose(cmu[on_floor], (LOW.mu_floor * want)[on_floor], rtol=1e-6)
         seen.append(int(on_grain.sum()))
         state = new
     assert min(seen) > 0
@@ -84,7 +84,7 @@ def test_the_disorder_is_quenched_per_member_and_site():
 
 
 def test_same_seed_same_disorder_and_trajectory():
-    p = dict(LOW, disorder=0.3)
+    p = {"friction": LOW.replace(sigma=0.3)}
     a = simulate(SMALL, FRICTION_DISORDER, seeds=4, seed=9, params=p)
     b = simulate(SMALL, FRICTION_DISORDER, seeds=4, seed=9, params=p, chunk=7)
     c = simulate(SMALL, FRICTION_DISORDER, seeds=4, seed=10, params=p)
@@ -100,7 +100,7 @@ def test_every_member_settles_and_keeps_its_mass(sigma):
     (Up to sigma 0.5; from sigma 1 a few members fall into two-step cycles, docs/friction-model.md section 11.)
     """
     for scene, rule in ((SMALL, FRICTION_DISORDER), (small_scene(3), FRICTION3D_DISORDER)):
-        r = simulate(scene, rule, seeds=8, seed=1, params={"disorder": sigma}, max_steps=3000)
+        r = simulate(scene, rule, seeds=8, seed=1, params={"friction": Friction(sigma=sigma)}, max_steps=3000)
         assert r.all_settled and r.mass_conserved and r.steps < 3000
 
 
@@ -112,7 +112,7 @@ def test_disorder_removes_the_staircase_in_mu_grain():
     mu; with sigma = 0.2 it falls monotonically (within 2 sem) with no such jump.
     """
     g = np.round(np.arange(0.5, 1.201, 0.05), 3)
-    mus = [{"mu_grain": float(x)} for x in g]
+    mus = Friction(mu_grain=g)
 
     def worst(r):
         w, s = r["width_mm"], r["width_sem"]
@@ -123,7 +123,7 @@ def test_disorder_removes_the_staircase_in_mu_grain():
         return rise.max(), jump.max()
 
     rise0, jump0 = worst(crest_at(mus, seeds=64, scene=SMALL))
-    rise, jump = worst(crest_at(mus, seeds=64, scene=SMALL, disorder=0.2))
+    rise, jump = worst(crest_at(mus.replace(sigma=0.2), seeds=64, scene=SMALL))
     assert jump0 > 0  # the paper's rule: a staircase
     assert rise <= 0 and jump <= 0  # disorder: smooth and monotone
 
@@ -131,17 +131,17 @@ def test_disorder_removes_the_staircase_in_mu_grain():
 def test_changing_disorder_does_not_recompile():
     sc = scenes.cylinder(9, 6, margin=11)  # a runner of its own: no other test's shapes in its cache
     run = engine.dense_runner(sc, FRICTION_DISORDER)
-    simulate(sc, FRICTION_DISORDER, seeds=2, params={"disorder": 0.1})
+    simulate(sc, FRICTION_DISORDER, seeds=2, params={"friction": Friction(sigma=0.1)})
     n = run._cache_size()
-    simulate(sc, FRICTION_DISORDER, seeds=2, params={"disorder": 0.7, "mu_grain": 0.6})
-    simulate(sc, FRICTION_DISORDER, seeds=2, params={"disorder": np.array([0.0, 2.0])})
+    simulate(sc, FRICTION_DISORDER, seeds=2, params={"friction": Friction(mu_grain=0.6, sigma=0.7)})
+    simulate(sc, FRICTION_DISORDER, seeds=2, params={"friction": Friction(sigma=np.array([0.0, 2.0]))})
     assert run._cache_size() == n == 1
 
 
 @pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), 3.5])
 def test_bad_disorder_is_a_one_line_error(bad, capsys):
     with pytest.raises(ValueError, match="disorder"):
-        simulate(SMALL, FRICTION_DISORDER, seeds=1, params={"disorder": bad})
+        simulate(SMALL, FRICTION_DISORDER, seeds=1, params={"friction": Friction(sigma=bad)})
     assert main(["simulate", "--rule", "friction", "--disorder", str(bad), "--seeds", "2"]) == 2
     err = capsys.readouterr().err
     assert "disorder" in err and len(err.strip().splitlines()) == 1
@@ -160,18 +160,19 @@ def test_cli_simulate_and_sweep_with_disorder(capsys):
     assert main(["simulate", "--json", "--quiet", "--rule", "friction", "--disorder", "0.2", "--seeds", "4",
                  "--width-cells", "11", "--height-cells", "8"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["rule"] == "friction-disorder" and out["params"]["disorder"] == pytest.approx(0.2)
+    assert out["rule"] == "friction-disorder" and out["params"]["sigma"] == pytest.approx(0.2)
     assert out["settled"] and out["mass_conserved"]
-    assert main(["sweep", "--json", "--quiet", "--param", "disorder=0:0.4:3", "--seeds", "4", "--width-cells", "11",
+    assert main(["sweep", "--json", "--quiet", "--param", "sigma=0:0.4:3", "--seeds", "4", "--width-cells", "11",
                  "--height-cells", "8"]) == 0
     sw = json.loads(capsys.readouterr().out)
-    assert sw["rule"] == "friction-disorder" and sw["sweeps"][0]["param"] == "disorder"
+    assert sw["rule"] == "friction-disorder" and sw["sweeps"][0]["param"] == "sigma"
     assert len(sw["sweeps"][0]["values"]) == 3
 
 
 @pytest.mark.slow  # 21 s (the default tier's budget)
 def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys):
     from calibrate.cli import main as cal_main
+    from calibrate.fit.loops import as_friction
     from calibrate.judge import crest_at
 
     argv = ["fit", "--small", "--dim", "2", "--method", "grid", "--disorder", "0.2", "--points", "3", "--iters", "1",
@@ -180,9 +181,10 @@ def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys)
     d = json.loads(capsys.readouterr().out)
     assert d["mu"]["disorder"] == 0.2
     # The validation is the disordered exact CA at the fitted mu, on its fresh seeds (seed + 1).
-    ev = crest_at([d["mu"]], seeds=4, seed=1, scene=SMALL)
+    ev = crest_at(as_friction([d["mu"]]), seeds=4, seed=1, scene=SMALL)
     assert d["exact"]["width_mm"]["mean"] == pytest.approx(float(ev["width_mm"][0]))
-    plain = crest_at([{k: v for k, v in d["mu"].items() if k != "disorder"}], seeds=4, seed=1, scene=SMALL)
+    plain = crest_at(as_friction([{k: v for k, v in d["mu"].items() if k != "disorder"}]), seeds=4, seed=1,
+                     scene=SMALL)
     assert float(plain["width_mm"][0]) != float(ev["width_mm"][0])
     # --disorder is not --sigma (CMA-ES's step), and the gradient methods refuse it until their twin has it.
     assert cal_main(["fit", "--small", "--dim", "2", "--method", "relaxed", "--disorder", "0.2", "--quiet"]) == 2
@@ -192,7 +194,7 @@ def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys)
 def test_a_sweep_past_the_range_and_a_disorder_in_start_are_one_line_errors(capsys):
     from calibrate.fit import grid_fit
 
-    assert main(["sweep", "--param", "disorder=0:5:40", "--seeds", "2"]) == 2
+    assert main(["sweep", "--param", "sigma=0:5:40", "--seeds", "2"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     with pytest.raises(ValueError, match="disorder is its own argument"):
         grid_fit(start={"disorder": 0.2}, scene=SMALL, progress=False)

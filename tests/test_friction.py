@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxca import engine, forces, metrics, scenes
+from jaxca import Friction, engine, forces, metrics, scenes
 from jaxca.engine import ensemble_keys, simulate
 from jaxca.rules import FRICTION, MOORE
 from jaxca.sweeps import monotone_violations, sweep
@@ -12,8 +12,8 @@ from jaxca.tilt import onset_angle
 
 force_pass = jax.jit(forces.force_pass, static_argnames=("k",))
 
-HUGE = {"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6}
-MEASURED = {"mu_grain": 0.9, "mu_floor": 0.43}
+HUGE = {"friction": Friction(1e6, 1e6, 1e6)}
+MEASURED = {"friction": Friction(mu_grain=0.9, mu_floor=0.43)}
 
 
 @pytest.fixture(scope="module")
@@ -85,11 +85,11 @@ def test_pushes_point_outward_on_a_pile(moore_pile):
     assert np.all(d[cols[cols > centre + 0.5]] > 0) and np.all(d[cols[cols < centre - 0.5]] < 0)
 
 
-@pytest.mark.parametrize("rule_params", [MEASURED, {"mu_grain": 0.3, "mu_floor": 0.1}, {"mu_grain": 0.0, "mu_floor": 0.0}])
-def test_friction_conserves_mass_every_step(rule_params, rng):
+@pytest.mark.parametrize("mu", [(0.9, 0.43), (0.3, 0.1), (0.0, 0.0)])
+def test_friction_conserves_mass_every_step(mu, rng):
     scene = random_scene(rng, (12, 18), fill=0.55)
     step = jax.jit(engine.make_step(scene, FRICTION))
-    params = {"mu_wall": 0.43, **{k: jnp.float32(v) for k, v in rule_params.items()}}
+    params = {"friction": jax.tree.map(jnp.float32, Friction(mu_grain=mu[0], mu_floor=mu[1], mu_wall=0.43))}
     state = engine.State(jnp.asarray(scene.init), jnp.int32(0))
     key = jax.random.key(1)
     for _ in range(30):
@@ -99,7 +99,7 @@ def test_friction_conserves_mass_every_step(rule_params, rng):
 
 
 def test_frictionless_pile_runs_to_the_edge_and_is_flagged():
-    res = simulate(scenes.cylinder(9, 6, margin=8), FRICTION, seeds=2, params={"mu_grain": 0.0, "mu_floor": 0.0})
+    res = simulate(scenes.cylinder(9, 6, margin=8), FRICTION, seeds=2, params={"friction": Friction(0.0, 0.0)})
     assert res.mass_conserved and res.edge_hit.all()
 
 
@@ -116,7 +116,8 @@ def test_sim2_direction():
     mu_floor = 0.2 also lets the base spread.
     """
     keys = ensemble_keys(0, 64)
-    params = {"mu_grain": np.float32([0.9] * 64 + [0.9] * 64), "mu_floor": np.float32([0.43] * 64 + [0.2] * 64)}
+    params = {"friction": Friction(mu_grain=np.float32([0.9] * 64 + [0.9] * 64),
+                                   mu_floor=np.float32([0.43] * 64 + [0.2] * 64))}
     a = metrics.crest(simulate(SWEEP_SCENE, MOORE, keys=keys).occ)
     res = simulate(SWEEP_SCENE, FRICTION, keys=jnp.tile(keys, 2), params=params)
     assert res.all_settled and res.mass_conserved and not res.edge_hit.any()
@@ -129,12 +130,12 @@ def test_sim2_direction():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,values,fixed", [
-    ("mu_floor", [0.1, 0.2, 0.3, 0.43, 0.6, 0.9, 1.2], {"mu_grain": 0.9}),
-    ("mu_grain", [0.3, 0.6, 0.9, 1.2, 1.5], {"mu_floor": 0.43}),
+    ("mu_floor", [0.1, 0.2, 0.3, 0.43, 0.6, 0.9, 1.2], Friction(mu_grain=0.9)),
+    ("mu_grain", [0.3, 0.6, 0.9, 1.2, 1.5], Friction(mu_floor=0.43)),
 ])
 def test_crest_is_monotone_in_mu(name, values, fixed):
     """Width non-increasing and height non-decreasing in each mu, within 3 sem."""
-    r = sweep(SWEEP_SCENE, FRICTION, name, values, seeds=64, fixed=fixed)
+    r = sweep(SWEEP_SCENE, FRICTION, name, values, seeds=64, friction=fixed)
     assert not any(r["edge_hit_fraction"])
     assert monotone_violations(r["width_mm"]["mean"], r["width_mm"]["sem"], increasing=False) == []
     assert monotone_violations(r["height_mm"]["mean"], r["height_mm"]["sem"], increasing=True) == []
@@ -147,8 +148,8 @@ def test_changing_mu_does_not_recompile():
     run = engine.dense_runner(sc, FRICTION)
     simulate(sc, FRICTION, seeds=2, params=MEASURED)
     n = run._cache_size()
-    simulate(sc, FRICTION, seeds=2, params={"mu_grain": 0.5, "mu_floor": 0.2, "mu_wall": 3.0})
-    simulate(sc, FRICTION, seeds=2, params={"mu_floor": np.array([0.1, 0.9])})
+    simulate(sc, FRICTION, seeds=2, params={"friction": Friction(0.5, 0.2, 3.0)})
+    simulate(sc, FRICTION, seeds=2, params={"friction": Friction(mu_floor=np.array([0.1, 0.9]))})
     assert run._cache_size() == n == 1
 
 
@@ -156,15 +157,14 @@ def test_changing_mu_does_not_recompile():
 @pytest.mark.parametrize("name", ["mu_grain", "mu_floor", "mu_wall"])
 def test_bad_mu_raises_value_error(name, bad):
     with pytest.raises(ValueError, match=name):
-        simulate(scenes.cylinder(9, 6), FRICTION, seeds=1, params={name: bad})
+        simulate(scenes.cylinder(9, 6), FRICTION, seeds=1, params={"friction": Friction(**{name: bad})})
 
 
 @pytest.mark.parametrize("mu", [0.43, 0.6, 0.9])
 @pytest.mark.parametrize("substrate", ["floor", "grain"])
 def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
-    params = {"mu_grain": 0.9, "mu_floor": 0.43, "mu_wall": 0.43}
-    params["mu_floor" if substrate == "floor" else "mu_grain"] = mu
-    out = onset_angle(FRICTION, params, substrate=substrate)
+    friction = Friction(**{"mu_floor" if substrate == "floor" else "mu_grain": mu})
+    out = onset_angle(FRICTION, friction, substrate=substrate)
     assert out["onset_deg"] is not None
     assert abs(out["onset_deg"] - np.degrees(np.arctan(mu))) <= out["resolution_deg"] + 1e-4
 
@@ -172,7 +172,7 @@ def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
 @pytest.mark.slow  # 13 s (the default tier's budget); the single-layer onset tests stay
 def test_tilt_onset_rises_with_mu_for_thick_layers():
     """Base sliding of a thick block; mu_grain is large so its 45-degree ends hold."""
-    onsets = [onset_angle(FRICTION, {"mu_grain": 1e3, "mu_floor": m, "mu_wall": 0.43}, layers=2)["onset_deg"]
+    onsets = [onset_angle(FRICTION, Friction(1e3, m, 0.43), layers=2)["onset_deg"]
               for m in (0.43, 0.6, 0.9)]
     assert onsets[0] < onsets[1] < onsets[2]
 
@@ -181,9 +181,8 @@ def test_tilt_onset_rises_with_mu_for_thick_layers():
 @pytest.mark.parametrize("layers", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_a_45_degree_step_holds_iff_mu_grain_reaches_tan_45(layers):
     """Eq. 1 on a step: the block's 45-degree ends slide on the level iff mu_grain < tan(45 deg) = 1."""
-    base = {"mu_floor": 1e3, "mu_wall": 0.43}
-    assert onset_angle(FRICTION, {"mu_grain": 0.95, **base}, layers=layers)["onset_deg"] == 0.0
-    assert onset_angle(FRICTION, {"mu_grain": 1.05, **base}, layers=layers)["onset_deg"] > 0.0
+    assert onset_angle(FRICTION, Friction(0.95, 1e3, 0.43), layers=layers)["onset_deg"] == 0.0
+    assert onset_angle(FRICTION, Friction(1.05, 1e3, 0.43), layers=layers)["onset_deg"] > 0.0
 
 
 def _context(scene, occ, params, key=jax.random.key(0)):
@@ -194,15 +193,14 @@ def _context(scene, occ, params, key=jax.random.key(0)):
     solid = jnp.asarray(scene.solid) if scene.solid.any() else None
     blocked = occ if solid is None else occ | solid
     coin = jax.random.bits(key, occ.shape, jnp.uint32)
-    return Context(occ, solid, lambda o: neighbour(blocked, o, True), coin,
-                   {k: jnp.float32(v) for k, v in params.items()})
+    return Context(occ, solid, lambda o: neighbour(blocked, o, True), coin, jax.tree.map(jnp.float32, params))
 
 
 @pytest.mark.parametrize("mu_floor", [0.2, 0.3, 0.43])
 def test_every_sliding_body_is_pushed_harder_than_its_friction(moore_pile, mu_floor):
     """Eq. 1 for the body: the sum of D - C over every proposed train is > 0."""
     scene = scenes.cylinder(21, 14, margin=20)
-    params = {"mu_grain": 0.9, "mu_floor": mu_floor, "mu_wall": 0.43}
+    params = {"friction": Friction(mu_floor=mu_floor)}
     n_trains = 0
 
     @jax.jit
@@ -230,7 +228,7 @@ def test_friction_mass_fuzz(rng):
     n = 64
     init = (rng.random((n, *scene.shape)) < 0.5) & ~scene.solid
     mu = rng.choice([0.0, 0.05, 0.3, 0.43, 0.9], size=(3, n)).astype(np.float32)
-    params = {"mu_grain": mu[0], "mu_floor": mu[1], "mu_wall": mu[2]}
+    params = {"friction": Friction(*mu, sigma=np.zeros(n, np.float32))}
     vstep = jax.vmap(engine.make_step(scene, FRICTION), in_axes=(engine.State(0, None), 0, 0),
                      out_axes=engine.State(0, None))
     keys = ensemble_keys(9, n)
@@ -288,7 +286,7 @@ def _count_eqns(jaxpr):
 
 def test_scene_without_walls_compiles_no_wall_term():
     """mu_wall is read only where the scene has solid cells: the no-wall step ignores it."""
-    params = {"mu_grain": jnp.float32(0.9), "mu_floor": jnp.float32(0.43), "mu_wall": jnp.float32(0.43)}
+    params = {"friction": jax.tree.map(jnp.float32, Friction())}
     key = jax.random.key(0)
     open_scene = scenes.cylinder(9, 6, margin=5)
     walled = scenes.Scene("walled", open_scene.init, np.zeros((6, 19), bool) | (np.arange(19) == 0))
@@ -296,7 +294,7 @@ def test_scene_without_walls_compiles_no_wall_term():
         engine.State(jnp.asarray(open_scene.init), jnp.int32(0)), key, params)
     j_wall = jax.make_jaxpr(engine.make_step(walled, FRICTION))(
         engine.State(jnp.asarray(walled.init), jnp.int32(0)), key, params)
-    mu_wall_open = j_open.jaxpr.invars[-1]  # params flatten in key order: mu_floor, mu_grain, mu_wall
+    mu_wall_open = j_open.jaxpr.invars[-2]  # a Friction flattens in field order: mu_grain, mu_floor, mu_wall, sigma
     used = {v for eqn in j_open.jaxpr.eqns for v in eqn.invars if not hasattr(v, "val")}
     assert mu_wall_open not in used
     assert _count_eqns(j_open.jaxpr) < _count_eqns(j_wall.jaxpr)

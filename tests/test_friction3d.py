@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxca import engine, metrics, scenes
+from jaxca import Friction, engine, metrics, scenes
 from jaxca.engine import simulate
 from jaxca.forces import force_pass as force_pass3d
 from jaxca.rules import FRICTION3D, MOORE3D
@@ -12,7 +12,7 @@ from jaxca.rules import FRICTION3D, MOORE3D
 FIRST_SLIDE = FRICTION3D.first_slide
 
 SMALL = scenes.cylinder3d(diameter=7, height=5, margin=7)  # 5 x 21 x 21, 185 grains
-LOW_MU = {"mu_grain": 0.4, "mu_floor": 0.3, "mu_wall": 0.43}  # friction spreads the small heap here
+LOW_MU = {"friction": Friction(0.4, 0.3, 0.43)}  # friction spreads the small heap here
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def test_pushes_point_outward_on_a_heap(moore_heap):
 
 @pytest.mark.slow  # 27 s (the default tier's budget); the 2D one stays
 def test_huge_mu_is_the_3d_moore_rule_bit_for_bit():
-    huge = {"mu_grain": 1e6, "mu_floor": 1e6, "mu_wall": 1e6}
+    huge = {"friction": Friction(1e6, 1e6, 1e6)}
     a = simulate(SMALL, FRICTION3D, seeds=8, seed=2, params=huge)
     b = simulate(SMALL, MOORE3D, seeds=8, seed=2)
     assert np.array_equal(a.occ, b.occ) and a.steps == b.steps
@@ -97,7 +97,7 @@ def test_mass_exact_every_step_with_solids_and_walls(pile_among_solids):
     step = jax.jit(jax.vmap(engine.make_step(sc, FRICTION3D), in_axes=(0, 0, None)))
     keys = engine.ensemble_keys(1, 8)
     state = engine.State(jnp.broadcast_to(jnp.asarray(occ), (8,) + occ.shape), jnp.zeros(8, jnp.int32))
-    mu = {"mu_grain": jnp.float32(0.3), "mu_floor": jnp.float32(0.2), "mu_wall": jnp.float32(0.3)}
+    mu = {"friction": jax.tree.map(jnp.float32, Friction(0.3, 0.2, 0.3))}
     moved = 0
     for _ in range(8):
         new = step(state, keys, mu)
@@ -139,10 +139,10 @@ def test_quarter_turn_and_mirror_symmetry_of_ensemble_statistics(low_mu_ensemble
 
 def _step_once(occ, solid=None, params=None, seed=0):
     sc = scenes.Scene("case", occ, np.zeros_like(occ) if solid is None else solid)
-    p = dict(params or {"mu_grain": 0.1, "mu_floor": 0.1, "mu_wall": 0.43})
+    p = params or {"friction": Friction(0.1, 0.1, 0.43)}
     step = jax.jit(engine.make_step(sc, FRICTION3D))
     new = step(engine.State(jnp.asarray(occ), jnp.int32(0)), engine.ensemble_keys(seed, 1)[0],
-               {k: jnp.float32(v) for k, v in p.items()})
+               jax.tree.map(jnp.float32, p))
     return np.asarray(new.occ)
 
 
@@ -154,7 +154,7 @@ def _choices(occ, params, coin=0):
         ctx = Context(o, None, lambda d: neighbour(o, d, True), jnp.full(occ.shape, coin, jnp.uint32), p)
         return FRICTION3D.propose(ctx)[0]
 
-    return np.asarray(jax.jit(propose)(jnp.asarray(occ), {k: jnp.float32(v) for k, v in params.items()}))
+    return np.asarray(jax.jit(propose)(jnp.asarray(occ), jax.tree.map(jnp.float32, params)))
 
 
 @pytest.mark.slow  # 26 s (the default tier's budget)
@@ -164,7 +164,7 @@ def test_slides_point_away_from_the_centre_along_one_axis():
     occ[0, 2:7, 2:7] = True  # a 5 x 5 base
     occ[1, 3:6, 3:6] = True  # a 3 x 3 layer on it
     occ[2, 4, 4] = True  # one grain on top
-    params = {"mu_grain": 0.05, "mu_floor": 0.05, "mu_wall": 0.43}
+    params = {"friction": Friction(0.05, 0.05, 0.43)}
     ch = _choices(occ, params)
     slides = ch >= FIRST_SLIDE
     assert slides.any()
@@ -202,7 +202,7 @@ def test_line_views_invert_on_a_non_square_lattice():
 def test_a_grain_pushed_equally_along_x_and_y_slides_along_the_axis_its_coin_picks():
     """The corner grain of the pyramid's middle layer: equal force along +x and +y (an exact tie)."""
     occ = _pyramid()
-    params = {"mu_grain": 0.05, "mu_floor": 0.05, "mu_wall": 0.43}
+    params = {"friction": Friction(0.05, 0.05, 0.43)}
     corner = (1, 5, 6)
     picks = {}
     for bit in (0, 1):
@@ -239,7 +239,7 @@ def test_trains_and_carried_stacks_never_put_two_grains_in_one_cell(pile_among_s
     cases = [(_pyramid((4, 11, 13), (5, 6)), np.zeros((4, 11, 13), bool)), (occ_r, solid_r)]
     pyr = cases[0][0]
     pyr[3, 5, 6] = True  # a column on the pyramid: a stack to carry
-    params = {"mu_grain": jnp.float32(0.05), "mu_floor": jnp.float32(0.05), "mu_wall": jnp.float32(0.1)}
+    params = {"friction": jax.tree.map(jnp.float32, Friction(0.05, 0.05, 0.1))}
     total_heads = total_followers = 0
     for occ, solid in cases:
         o, s = jnp.asarray(occ), jnp.asarray(solid)
@@ -258,10 +258,10 @@ def test_trains_and_carried_stacks_never_put_two_grains_in_one_cell(pile_among_s
 def test_changing_mu_does_not_recompile():
     sc = scenes.cylinder3d(diameter=5, height=4, margin=5)  # a scene of its own: its runner starts empty
     run = engine.dense_runner(sc, FRICTION3D)
-    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.5})
+    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"friction": Friction(mu_grain=0.5)})
     n = run._cache_size()
-    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_grain": 0.7, "mu_floor": 0.2})
-    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"mu_floor": np.array([0.1, 0.9])})
+    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"friction": Friction(0.7, 0.2)})
+    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"friction": Friction(mu_floor=np.array([0.1, 0.9]))})
     assert run._cache_size() == n == 1
 
 

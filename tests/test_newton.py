@@ -10,6 +10,7 @@ from calibrate.fit.methods import _jacobian, gauss_newton_step
 from calibrate.fit.uncertainty import one_cell_range
 from calibrate.judge import crest_at, small_scene
 from calibrate.targets import Target
+from jaxca import Friction
 
 SMALL3 = small_scene(3)
 TRUTH = {"mu_grain": 0.62, "mu_floor": 0.43}  # away from the measured 0.9 and from the trust region's first step
@@ -84,7 +85,7 @@ def test_one_cell_range_of_a_linear_crest_is_the_analytic_interval():
 @pytest.mark.slow
 def test_synthetic_target_on_the_small_3d_scene_is_recovered_within_one_cell_and_its_range_holds_the_truth():
     """Issue 17's synthetic check: a target made by the exact disordered 3D CA at TRUTH, fitted from the measured mu."""
-    ev = crest_at([TRUTH], seeds=64, seed=99, scene=SMALL3, disorder=0.2)
+    ev = crest_at(Friction(**TRUTH, sigma=0.2), seeds=64, seed=99, scene=SMALL3)
     target = Target(float(ev["width_mm"][0]), float(ev["height_mm"][0]))
     r = newton_fit(target, scene=SMALL3, validate_seeds=64, progress=False)
     assert r.method == "newton" and r.mu["disorder"] == 0.2 and r.exact["seeds"] == 64

@@ -7,6 +7,7 @@ import pytest
 from calibrate.estimators.pathwise import _estimator as pathwise_estimator
 from calibrate.estimators.pathwise import pathwise_gradient
 from calibrate.judge import crest_at, small_scene
+from jaxca import Friction
 from jaxca.twin.friction import exceed_prob, gate_prob, relaxed_friction_run, relaxed_friction_step
 
 SMALL = small_scene()
@@ -61,10 +62,9 @@ def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
     with jax.debug_nans(True):
         for sigma in (0.0, 1e-4, 0.2, 1.0, 3.0):
             for mu in (0.0, 1e-6, 0.5, 1e6):
-                th = {"mu_grain": jnp.float32(mu), "mu_floor": jnp.float32(mu), "mu_wall": jnp.float32(mu),
-                      "disorder": jnp.float32(sigma)}
+                th = jax.tree.map(jnp.float32, Friction(mu, mu, mu, sigma))
                 g = f(th)
-                assert all(np.isfinite(float(v)) for v in g.values()), (sigma, mu, g)
+                assert all(np.isfinite(float(v)) for v in g.as_dict().values()), (sigma, mu, g)
         # The exceed probability itself, at every corner (zero resist, exact ties, huge ratios).
         grad = jax.grad(lambda e, m, q, s: exceed_prob(e, m, q, s), argnums=(0, 1, 2, 3))
         for args in [(0.0, 0.0, 0.0, 0.0), (1e-30, 1e-30, 1e-60, 0.2), (-1.0, 1.0, 1.0, 0.2), (5.0, 1e-7, 1e-14, 3.0),
@@ -77,7 +77,7 @@ def test_gradients_finite_under_debug_nans_at_extreme_sigma_and_mu():
                                    pytest.param(3.0, marks=pytest.mark.slow)])
 def test_disordered_twin_keeps_mass_and_bounds(rng, sigma):
     step = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disordered=True))
-    th = {"mu_grain": 0.6, "mu_floor": 0.3, "mu_wall": 0.3, "disorder": sigma}
+    th = Friction(0.6, 0.3, 0.3, sigma)
     for _ in range(5):
         p = jnp.asarray(rng.random((8, 16)) * (rng.random((8, 16)) < 0.7), jnp.float32)
         m0 = float(p.sum())
@@ -90,17 +90,17 @@ def test_disordered_twin_keeps_mass_and_bounds(rng, sigma):
 @pytest.mark.slow  # 16 s (the default tier's budget)
 def test_sigma_zero_twin_is_the_cold_twin_on_binary_piles(rng):
     """At sigma 0 every disordered test is the hard one: the cold (tau -> 0) twin on binary piles."""
-    cold = jax.jit(lambda p, th: relaxed_friction_step(p, th, None))
+    cold = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, tau=1e-7))
     dis = jax.jit(lambda p, th: relaxed_friction_step(p, th, None, disordered=True))
-    mu = {"mu_grain": 0.9, "mu_floor": 0.2, "mu_wall": 0.43}
+    mu = Friction(0.9, 0.2, 0.43)
     differ = 0
     for _ in range(40):
         occ = np.zeros((8, 16), np.float32)
         c = rng.integers(3, 13)
         for x in range(16):
             occ[: max(0, int(rng.integers(2, 8)) - abs(x - c)), x] = 1.0
-        a = np.asarray(cold(jnp.asarray(occ), {**mu, "tau": 1e-7}))
-        b = np.asarray(dis(jnp.asarray(occ), {**mu, "disorder": 0.0}))
+        a = np.asarray(cold(jnp.asarray(occ), mu))
+        b = np.asarray(dis(jnp.asarray(occ), mu.replace(sigma=0.0)))
         differ += not np.allclose(a, b, atol=1e-5)
     assert differ == 0
 
@@ -108,9 +108,9 @@ def test_sigma_zero_twin_is_the_cold_twin_on_binary_piles(rng):
 @pytest.mark.slow
 def test_pathwise_forward_is_the_exact_ca_and_changing_mu_does_not_recompile():
     """The straight-through estimate's crest is the exact disordered ensemble's (same keys), bit for bit."""
-    pt = {"mu_grain": 0.9, "mu_floor": 0.2, "mu_wall": 0.2, "disorder": 0.2}
+    pt = Friction(0.9, 0.2, 0.2, 0.2)
     r = pathwise_gradient(SMALL, pt, seeds=8, seed=3, steps=120)
-    ev = crest_at([pt], seeds=8, seed=3, scene=SMALL, disorder=0.2)
+    ev = crest_at(pt, seeds=8, seed=3, scene=SMALL)
     assert r["unsettled"] == 0 and ev["settled"][0] == 1.0
     assert r["width_mm"] == pytest.approx(float(ev["width_mm"][0]), abs=1e-4)
     assert r["height_mm"] == pytest.approx(float(ev["height_mm"][0]), abs=1e-4)
@@ -118,10 +118,10 @@ def test_pathwise_forward_is_the_exact_ca_and_changing_mu_does_not_recompile():
         assert np.isfinite(r["dcrest"][n]).all() and np.isfinite(r["grad"][n])
     fn = pathwise_estimator(SMALL, 120)
     before = fn._cache_size()
-    pathwise_gradient(SMALL, {**pt, "mu_floor": 0.35, "disorder": 0.3}, seeds=8, seed=3, steps=120)
+    pathwise_gradient(SMALL, pt.replace(mu_floor=0.35, sigma=0.3), seeds=8, seed=3, steps=120)
     assert fn._cache_size() == before
     with pytest.raises(ValueError, match="sigma > 0"):
-        pathwise_gradient(SMALL, {**pt, "disorder": 0.0}, seeds=8, steps=120)
+        pathwise_gradient(SMALL, pt.replace(sigma=0.0), seeds=8, steps=120)
 
 
 @pytest.mark.slow
@@ -131,12 +131,12 @@ def test_3d_twin_jacobian_and_pathwise_forward_on_the_small_3d_scene():
     from calibrate.estimators.relaxed import relaxed_gradient
 
     sc = small_scene(3)
-    pt = {"mu_grain": 0.48, "mu_floor": 0.43, "mu_wall": 0.43, "disorder": 0.2}
+    pt = Friction(0.48, 0.43, 0.43, 0.2)
     r = relaxed_gradient(sc, pt, steps=40)
     assert all(np.isfinite(r["dcrest"][n]).all() for n in ("mu_grain", "mu_floor"))
     assert abs(r["mass"] - sc.init.sum()) < 1e-2
     pw = pathwise_gradient(sc, pt, seeds=4, seed=2, steps=40)
-    ev = crest_at([pt], seeds=4, seed=2, scene=sc, disorder=0.2)
+    ev = crest_at(pt, seeds=4, seed=2, scene=sc)
     assert pw["unsettled"] == 0 and ev["settled"][0] == 1.0
     assert pw["width_mm"] == pytest.approx(float(ev["width_mm"][0]), abs=1e-3)
     assert pw["height_mm"] == pytest.approx(float(ev["height_mm"][0]), abs=1e-3)
@@ -162,10 +162,10 @@ def test_one_disordered_twin_step_is_nearer_the_exact_disordered_expectation_tha
         c = rng.integers(3, 13)
         for x in range(nx):
             occ[: max(0, int(rng.integers(2, nz)) - abs(x - c)), x] = True
-        mu = {"mu_grain": float(rng.choice([0.3, 0.6, 0.9])), "mu_floor": float(rng.choice([0.1, 0.2, 0.43])),
-              "mu_wall": 0.43}
-        want = np.asarray(exact(State(jnp.asarray(occ), jnp.int32(0)), keys, {**mu, "disorder": 0.3}).occ).mean(0)
+        mu = Friction(float(rng.choice([0.3, 0.6, 0.9])), float(rng.choice([0.1, 0.2, 0.43])), 0.43)
+        want = np.asarray(exact(State(jnp.asarray(occ), jnp.int32(0)), keys,
+                                {"friction": mu.replace(sigma=0.3)}).occ).mean(0)
         p = jnp.asarray(occ, jnp.float32)
-        soft += np.abs(np.asarray(twin(p, {**mu, "disorder": 0.3})) - want).sum()
-        hard += np.abs(np.asarray(twin(p, {**mu, "disorder": 0.0})) - want).sum()
+        soft += np.abs(np.asarray(twin(p, mu.replace(sigma=0.3))) - want).sum()
+        hard += np.abs(np.asarray(twin(p, mu.replace(sigma=0.0))) - want).sum()
     assert soft < hard, (soft, hard)

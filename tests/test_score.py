@@ -9,7 +9,7 @@ import pytest
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.estimators.score import score_gradient
 from calibrate.targets import Target
-from jaxca import metrics, simulate
+from jaxca import Friction, metrics, simulate
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.lattice import CELL_MM
 from jaxca.metrics import crest_cells as _crest_cells
@@ -45,14 +45,14 @@ def test_bad_tau(bad):
 def test_score_gradient_sign_matches_exact_finite_differences():
     """Width-only loss above the target: raising mu_floor narrows the crest, so dL/dmu_floor < 0."""
     target = Target(155.0, 30.0, 1.0, 0.0)
-    r = score_gradient(SCENE, {"mu_floor": 0.2, "tau": 0.05}, target=target, seeds=64, steps=150)
-    e = crest_at([{"mu_floor": 0.18}, {"mu_floor": 0.22}], seeds=64)
+    r = score_gradient(SCENE, Friction(mu_floor=0.2), tau=0.05, target=target, seeds=64, steps=150)
+    e = crest_at(Friction(mu_floor=[0.18, 0.22]), seeds=64)
     fd = ((e["width_mm"][1] - 155) ** 2 - (e["width_mm"][0] - 155) ** 2) / 155**2 / 0.04
     assert fd < 0 and r["grad"]["mu_floor"] < 0
     assert np.isfinite(list(r["grad"].values())).all()
     assert r["grad"]["mu_wall"] == 0.0  # the cylinder has no walls
     with pytest.raises(ValueError, match="seeds"):
-        score_gradient(SCENE, {"tau": 0.05}, seeds=1)
+        score_gradient(SCENE, Friction(), tau=0.05, seeds=1)
 
 
 # ------------------------------------------------------------------ 3D: the stochastic 3D rule and its estimator
@@ -63,10 +63,9 @@ SMALL3 = small_scene(3)
 def test_cold_stochastic_3d_rule_is_the_exact_3d_rule():
     """At the measured mu and at a low mu where trains and carried stacks occur (friction moves grains there)."""
     keys = ensemble_keys(4, 8)
-    low = {"mu_grain": 0.4, "mu_floor": 0.3}
-    for mu in ({}, low):
-        a = simulate(SMALL3, FRICTION3D, keys=keys, params=mu)
-        b = simulate(SMALL3, STOCHASTIC_FRICTION3D, keys=keys, params={**mu, "tau": 1e-6})
+    for mu in (Friction(), Friction(mu_grain=0.4, mu_floor=0.3)):
+        a = simulate(SMALL3, FRICTION3D, keys=keys, params={"friction": mu})
+        b = simulate(SMALL3, STOCHASTIC_FRICTION3D, keys=keys, params={"friction": mu, "tau": 1e-6})
         np.testing.assert_array_equal(a.occ, b.occ)
         assert b.mass_conserved
     assert not np.array_equal(a.occ, simulate(SMALL3, MOORE3D, keys=keys).occ)  # the slides were live
@@ -113,10 +112,11 @@ def test_stochastic_3d_log_probability_has_zero_mean_score():
     rule = STOCHASTIC_FRICTION3D
     step = make_step(SMALL3, rule, with_aux=True)
     occ = jnp.asarray(simulate(SMALL3, FRICTION3D, keys=ensemble_keys(4, 8), max_steps=3).occ[0])  # collapsing
-    base = {k: v[0] for k, v in resolve_params(SMALL3, rule, {"mu_floor": 0.3, "tau": 0.5}, 1).items()}
+    base = jax.tree.map(lambda v: v[0], resolve_params(SMALL3, rule, {"friction": Friction(mu_floor=0.3), "tau": 0.5},
+                                                       1))
 
     def logp(mu, key):
-        return step(State(occ, jnp.int32(3)), key, {**base, "mu_grain": mu})[1][-1]
+        return step(State(occ, jnp.int32(3)), key, {**base, "friction": base["friction"].replace(mu_grain=mu)})[1][-1]
 
     g = np.asarray(jax.jit(jax.vmap(jax.grad(logp), in_axes=(None, 0)))(jnp.float32(0.5), ensemble_keys(9, 1024)))
     assert np.isfinite(g).all() and g.std() > 0
@@ -138,8 +138,8 @@ def test_score_crest_in_3d_is_crest3d():
 def test_score_gradient_3d_sign_matches_exact_finite_differences():
     """Width-only loss below the target (the small 3D pile is 46-52 mm, the target 60): dL/dmu_grain > 0."""
     target = Target(60.0, 14.0, 1.0, 0.0)
-    r = score_gradient(SMALL3, {"mu_grain": 0.5, "tau": 0.05}, target=target, seeds=32, steps=40)
-    e = crest_at([{"mu_grain": 0.45}, {"mu_grain": 0.55}], seeds=64, scene=SMALL3)
+    r = score_gradient(SMALL3, Friction(mu_grain=0.5), tau=0.05, target=target, seeds=32, steps=40)
+    e = crest_at(Friction(mu_grain=[0.45, 0.55]), seeds=64, scene=SMALL3)
     fd = ((e["width_mm"][1] - 60) ** 2 - (e["width_mm"][0] - 60) ** 2) / 60**2 / 0.1
     assert fd > 0 and r["grad"]["mu_grain"] > 0, (fd, r)  # 0.25 and 0.10 when written (0.10, 0.19 other seeds)
     assert np.isfinite(list(r["grad"].values())).all()

@@ -13,7 +13,7 @@ import pytest
 
 SCRIPT = textwrap.dedent("""
     import json, jax, numpy as np
-    from jaxca import engine, scenes
+    from jaxca import Friction, engine, scenes
     from jaxca.rules import FRICTION, MOORE
     from jaxca.sweeps import ensemble_crests
     devs = jax.devices()
@@ -27,13 +27,13 @@ SCRIPT = textwrap.dedent("""
         "moore-dense": lambda d: engine.simulate(lifted, MOORE, seeds=6, seed=2, devices=d),
         "moore-packed": lambda d: engine.simulate(sc, MOORE, seeds=200, seed=2, backend="packed", devices=d),
         "friction-sweep": lambda d: engine.simulate(sc, FRICTION, seeds=8, seed=4, devices=d,
-                                                    params={"mu_floor": np.linspace(0.2, 0.9, 8)}),
+                                                    params={"friction": Friction(mu_floor=np.linspace(0.2, 0.9, 8))}),
     }
     for name, run in cases.items():
         a, b = run(None), run(devs[:1])
         out[name] = bool(np.array_equal(a.occ, b.occ) and np.array_equal(a.settle_step, b.settle_step)
                          and a.steps == b.steps and np.array_equal(a.edge_hit, b.edge_hit))
-    sweep = ensemble_crests(sc, FRICTION, {"mu_floor": [0.3, 0.6, 0.9]}, 3, seeds=4, seed=1)
+    sweep = ensemble_crests(sc, FRICTION, {"friction": Friction(mu_floor=[0.3, 0.6, 0.9])}, 3, seeds=4, seed=1)
     out["sweep_members"] = int(sweep["members"])
     print(json.dumps(out))
 """)

@@ -11,7 +11,7 @@ pytestmark = pytest.mark.slow  # long runs of every stiff and extreme case (the 
 # flagged (then move it out of here).
 KNOWN_FAILING = {
     "friction disorder sigma = 3 (the widest accepted): finite, mass exact, settled":
-        "sigma 3 (MAX_DISORDER), measured: 2 of 8 members (25 %) of the small 2D scene settle in 3000 steps"
+        "sigma 3 (MAX_SIGMA), measured: 2 of 8 members (25 %) of the small 2D scene settle in 3000 steps"
         " (seed 1; the rest cycle between nearly frictionless sites, 2 of 8 reach the domain edge). The full"
         " case's 3D part: 4 of 4 settle, all at the domain edge. docs/friction-model.md section 11",
 }

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from calibrate.judge import small_scene
-from jaxca import metrics, scenes
+from jaxca import Friction, metrics, scenes
 from jaxca.engine import State, make_step
 from jaxca.rules import FRICTION3D, MOORE3D
 from jaxca.twin.friction import check_relaxable, relaxed_friction_run, relaxed_friction_step
@@ -17,7 +17,6 @@ NZ, NX, NY = 6, 8, 8
 WALLS = np.zeros((NZ, NX, NY), bool)
 WALLS[:4, 0, :] = WALLS[:3, :, 7] = WALLS[0, 5, 2] = True
 KEYS = jax.random.split(jax.random.key(1), 16)
-MU = ("mu_grain", "mu_floor", "mu_wall")
 
 
 def _piles(rng, n, solid):
@@ -33,8 +32,10 @@ def _piles(rng, n, solid):
 
 
 def _random_mu(rng, n):
-    return {"mu_grain": rng.choice([0.2, 0.5, 0.9, 1.3], n), "mu_floor": rng.choice([0.05, 0.2, 0.43], n),
-            "mu_wall": rng.choice([0.0, 0.43, 2.0], n)}
+    """``n`` random coefficient sets, float32 ``(n,)`` fields (sigma 0)."""
+    return Friction(rng.choice([0.2, 0.5, 0.9, 1.3], n).astype(np.float32),
+                    rng.choice([0.05, 0.2, 0.43], n).astype(np.float32),
+                    rng.choice([0.0, 0.43, 2.0], n).astype(np.float32), np.zeros(n, np.float32))
 
 
 B = 32
@@ -42,12 +43,16 @@ B = 32
 
 
 @functools.lru_cache(maxsize=None)
-def _twin(walls: bool, disorder: bool):
-    """The twin's step on B states, each with its own mu, at one temperature (tau, or sigma with ``disorder``)."""
-    name = "disorder" if disorder else "tau"
+def _twin(walls: bool, disordered: bool):
+    """The twin's step on B states, each with its own mu, at one temperature (tau, or sigma when ``disordered``)."""
     solid = WALLS if walls else None
-    return jax.jit(jax.vmap(lambda q, m, t: relaxed_friction_step(q, {**m, name: t}, solid, disordered=disorder),
-                            in_axes=(0, 0, None)))
+
+    def step(q, m, t):
+        if disordered:
+            return relaxed_friction_step(q, m.replace(sigma=t), solid, disordered=True)
+        return relaxed_friction_step(q, m, solid, tau=t)
+
+    return jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -103,9 +108,9 @@ def test_binary_cold_relaxed_step_is_the_exact_step(rng, walls):
     scene = scenes.Scene("r", np.zeros((NZ, NX, NY), bool), sol)
     n = 8 * B
     occ = _piles(rng, n, sol)
-    mu = {k: v.astype(np.float32) for k, v in _random_mu(rng, n).items()}
+    mu = _random_mu(rng, n)
     per_key = jax.vmap(make_step(scene, FRICTION3D), in_axes=(None, 0, None))
-    exact = jax.jit(jax.vmap(lambda o, m: per_key(State(o, jnp.int32(0)), KEYS, m).occ))
+    exact = jax.jit(jax.vmap(lambda o, m: per_key(State(o, jnp.int32(0)), KEYS, {"friction": m}).occ))
     outs = _batched(exact, occ, mu)
     tie_free = (outs == outs[:, :1]).all(axis=(1, 2, 3, 4))
     # The relaxed 3D Moore step on binary states is the exact Moore step's expectation (the first test), and a
@@ -113,11 +118,11 @@ def test_binary_cold_relaxed_step_is_the_exact_step(rng, walls):
     moore = _batched(lambda q: _moore(walls)(q), occ.astype(np.float32))
     friction_moves = tie_free & (np.abs(moore - outs[:, 0]) > 1e-5).any(axis=(1, 2, 3))
     p = occ.astype(np.float32)
-    for disorder, temp in ((False, 1e-7),) + (((True, 0.0),) if walls else ()):
-        got = _batched(lambda q, m: _twin(walls, disorder)(q, m, jnp.float32(temp)), p, mu)
+    for disordered, temp in ((False, 1e-7),) + (((True, 0.0),) if walls else ()):
+        got = _batched(lambda q, m: _twin(walls, disordered)(q, m, jnp.float32(temp)), p, mu)
         err = np.abs(got - outs[:, 0]).max(axis=(1, 2, 3))
         bad = np.flatnonzero(tie_free & (err > 1e-5))
-        assert bad.size == 0, (disorder, bad, err[bad])
+        assert bad.size == 0, (disordered, bad, err[bad])
     print(f"\n{'walls' if walls else 'open'}: {tie_free.sum()} tie-free piles of {n}, "
           f"{friction_moves.sum()} with friction moves")
     assert tie_free.sum() >= 60 and friction_moves.sum() >= 25, (tie_free.sum(), friction_moves.sum())
@@ -127,24 +132,24 @@ def test_binary_cold_relaxed_step_is_the_exact_step(rng, walls):
 def test_fractional_states_keep_mass_and_bounds(rng):
     """Random fractional states, tau and sigma from cold to hot: mass to rounding, p in [0, 1], no grain in a solid."""
     p0 = (rng.random((B, NZ, NX, NY)) * (rng.random((B, NZ, NX, NY)) < 0.7) * ~WALLS).astype(np.float32)
-    mu = {"mu_grain": rng.choice([0.0, 0.3, 0.9], B), "mu_floor": rng.choice([0.0, 0.05, 0.4], B),
-          "mu_wall": np.full(B, 0.4)}
-    mu = {k: jnp.asarray(v, jnp.float32) for k, v in mu.items()}
+    mu = jax.tree.map(lambda v: jnp.asarray(v, jnp.float32),
+                      Friction(rng.choice([0.0, 0.3, 0.9], B), rng.choice([0.0, 0.05, 0.4], B), np.full(B, 0.4),
+                               np.zeros(B)))
     m0 = p0.sum(axis=(1, 2, 3))
-    for disorder, temps in ((False, (1e-4, 1e-2, 1.0, 10.0)), (True, (0.0, 1e-4, 0.2, 3.0))):
+    for disordered, temps in ((False, (1e-4, 1e-2, 1.0, 10.0)), (True, (0.0, 1e-4, 0.2, 3.0))):
         for t in temps:
             p = jnp.asarray(p0)
             for _ in range(4):
-                p = _twin(True, disorder)(p, mu, jnp.float32(t))
-            assert np.all(np.abs(np.asarray(p.sum(axis=(1, 2, 3))) - m0) < 1e-4 * m0), (disorder, t)
-            assert float(p.min()) >= -1e-6 and float(p.max()) <= 1 + 1e-6, (disorder, t)
+                p = _twin(True, disordered)(p, mu, jnp.float32(t))
+            assert np.all(np.abs(np.asarray(p.sum(axis=(1, 2, 3))) - m0) < 1e-4 * m0), (disordered, t)
+            assert float(p.min()) >= -1e-6 and float(p.max()) <= 1 + 1e-6, (disordered, t)
             assert float(jnp.abs(jnp.where(WALLS, p, 0.0)).max()) < 1e-6
 
 
 @pytest.mark.slow  # 23 s (the default tier's budget); the 2D one stays
 def test_huge_friction_is_the_relaxed_3d_moore_rule(rng):
     p = rng.random((B, NZ, NX, NY)).astype(np.float32)
-    mu = {n: jnp.full(B, 1e6, jnp.float32) for n in MU}
+    mu = Friction(*(jnp.full(B, v, jnp.float32) for v in (1e6, 1e6, 1e6, 0.0)))
     got = _twin(False, False)(jnp.asarray(p), mu, jnp.float32(0.1))
     np.testing.assert_allclose(got, _moore(False)(jnp.asarray(p)), atol=1e-6)
 
@@ -167,20 +172,19 @@ def test_static_3d_scene_run_and_gradients_finite_under_debug_nans():
 
     g_run = jax.jit(jax.grad(lambda th: crest(relaxed_friction_run(TINY, th, 12, disordered=True)), has_aux=True))
     p1 = jnp.asarray(TINY.init * np.random.default_rng(0).uniform(0.3, 1.0, TINY.init.shape), jnp.float32)
-    g_step = jax.jit(jax.grad(lambda th: crest(relaxed_friction_step(p1, th))[0]))
+    g_step = jax.jit(jax.grad(lambda th, tau: crest(relaxed_friction_step(p1, th, tau=tau))[0]))
     with jax.debug_nans(True):
         for mu in (0.0, 1e6):
             for sigma in (0.0, 1e-4, 0.2, 3.0):
-                g, p = g_run({n: jnp.float32(mu) for n in MU} | {"disorder": jnp.float32(sigma)})
-                assert all(np.isfinite(float(v)) for v in g.values()), (mu, sigma, g)
+                g, p = g_run(jax.tree.map(jnp.float32, Friction(mu, mu, mu, sigma)))
+                assert all(np.isfinite(float(v)) for v in g.as_dict().values()), (mu, sigma, g)
                 assert abs(float(p.sum()) - TINY.init.sum()) < 1e-3 and float(p.min()) >= -1e-6
                 assert float(p.max()) <= 1 + 1e-6
             for tau in (1e-3, 1.0):
-                g = g_step({n: jnp.float32(mu) for n in MU} | {"tau": jnp.float32(tau)})
-                assert all(np.isfinite(float(v)) for v in g.values()), (mu, tau, g)
-        g, _ = g_run({"mu_grain": jnp.float32(0.5), "mu_floor": jnp.float32(0.3), "mu_wall": jnp.float32(0.3),
-                      "disorder": jnp.float32(0.2)})
-        assert all(np.isfinite(float(v)) for v in g.values()) and float(g["mu_grain"]) != 0.0, g
+                g = g_step(jax.tree.map(jnp.float32, Friction(mu, mu, mu)), jnp.float32(tau))
+                assert all(np.isfinite(float(v)) for v in g.as_dict().values()), (mu, tau, g)
+        g, _ = g_run(jax.tree.map(jnp.float32, Friction(0.5, 0.3, 0.3, 0.2)))
+        assert all(np.isfinite(float(v)) for v in g.as_dict().values()) and float(g.mu_grain) != 0.0, g
 
 
 def test_soft_3d_crest_is_the_exact_crest_on_binary_piles(rng):

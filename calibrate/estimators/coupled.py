@@ -109,6 +109,7 @@ import jax.numpy as jnp
 from calibrate.estimators.score import stochastic_rule_for
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
+from jaxca.coefficients import COEFFICIENTS, Friction, flat, unflat
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.metrics import crest_mm
 
@@ -146,7 +147,8 @@ def _runs(scene, steps: int, names: tuple) -> _Runs:
 
         head_grad = lambda th: jax.grad(logp, has_aux=True)(jnp.zeros(slots, jnp.float32), th)
         g, lin, new = jax.linearize(head_grad, theta, has_aux=True)
-        tangents = {k: jnp.asarray([float(k == m) for m in names], v.dtype) for k, v in theta.items()}
+        tangents = unflat(theta, {k: jnp.asarray([float(k == m) for m in names], v.dtype)
+                                  for k, v in flat(theta).items()})
         dp = -jax.vmap(lin)(tangents)  # dp/dtheta per name, (n, *slots)
         fire = g > 0
         p = jnp.where(fire, 1.0 - g, -g)
@@ -211,15 +213,15 @@ def _estimator(scene, steps: int, names: tuple):
     return jax.jit(estimate)
 
 
-def coupled_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=64, seed=0, steps=150,
+def coupled_gradient(scene, friction: Friction, tau=0.1, *, target: Target = EXPERIMENT, seeds=64, seed=0, steps=150,
                      names=NAMES):
     """Estimate d(loss of the ensemble-mean crest)/dtheta and dE[crest]/dtheta by coupled alternative paths.
 
     Args:
       scene: the cylinder scene (static), 2D or 3D (the 3D crest width is
         the mean deposit diameter).
-      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (scalars;
-        missing ones take the rule's defaults).
+      friction: the coefficients (scalars, a :class:`jaxca.Friction`; sigma 0).
+      tau: the random decisions' temperature, grain weights (> 0).
       seeds: ensemble size (>= 2, for the standard errors); member ``i``
         runs on ``ensemble_keys(seed, seeds)[i]``, as :func:`score_gradient`.
       steps: fixed horizon of every run (static).
@@ -243,11 +245,12 @@ def coupled_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=
         raise ValueError(f"the coupled estimator needs >= 2 seeds, got {seeds}")
     rule = stochastic_rule_for(scene)
     names = tuple(names)
-    bad = [k for k in names if k not in rule.param_names]
+    known = COEFFICIENTS + ("tau",)
+    bad = [k for k in names if k not in known]
     if bad or not names:
-        raise ValueError(f"names must be parameters of {rule.name!r} {rule.param_names}, got {names}")
-    p = resolve_params(scene, rule, params, 1)
-    theta = {k: v[0] for k, v in p.items()}
+        raise ValueError(f"names must be among {known} (the coefficients of {rule.name!r} and tau), got {names}")
+    p = resolve_params(scene, rule, {"friction": friction, "tau": tau}, 1)
+    theta = jax.tree.map(lambda v: v[0], p)
     r = jax.device_get(_estimator(scene, int(steps), names)(theta, ensemble_keys(seed, seeds), target))
     per = lambda a: {k: float(v) for k, v in zip(names, a)}
     crest = lambda a: {"width_mm": per(a[:, 0]), "height_mm": per(a[:, 1])}

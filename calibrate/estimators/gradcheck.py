@@ -53,7 +53,7 @@ import numpy as np
 
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.targets import EXPERIMENT, Target
-from jaxca.paper import MEASURED_MU
+from jaxca.coefficients import Friction
 
 NAMES = ("mu_grain", "mu_floor")
 QUANTITIES = ("width", "height")
@@ -80,15 +80,20 @@ def _say(progress):
     return (lambda m: print(m, file=sys.stderr, flush=True)) if progress else (lambda m: None)
 
 
+def _friction(pt, sigma=0.0, **shift):
+    """The coefficients of a check point ``{mu_grain, mu_floor}`` (mu_wall = mu_floor), moved by ``shift``."""
+    mu = {**pt, **shift}
+    return Friction(mu_grain=mu["mu_grain"], mu_floor=mu["mu_floor"], mu_wall=mu["mu_floor"], sigma=sigma)
+
+
 def _cands(pt, h, sigma):
-    return [{**MEASURED_MU, "mu_wall": pt["mu_floor"], **pt, "disorder": sigma, n: pt[n] + s * h}
-            for n in NAMES for s in (-1, 1)]
+    return [_friction(pt, sigma, **{n: pt[n] + s * h}) for n in NAMES for s in (-1, 1)]
 
 
 def paired_fd(points, *, h, sigma, seeds, seed, scene, max_steps=3000):
     """Per-member CRN central differences at every point: ``{(i, name, quantity): (seeds,) array}``, and crests."""
     cands = [c for pt in points for c in _cands(pt, h, sigma)]
-    ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, max_steps=max_steps)
+    ev = crest_at(Friction.stack(cands), seeds=seeds, seed=seed, scene=scene, max_steps=max_steps)
     out = {}
     for i in range(len(points)):
         for j, n in enumerate(NAMES):
@@ -180,18 +185,17 @@ def estimators():
         return {n: tuple(map(list, zip(*(_summary(d[(0, n, q)]) for q in QUANTITIES)))) for n in NAMES}
 
     def twin(scene, pt, sigma, seed, steps=150):
-        r = relaxed_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "disorder": sigma}, steps=steps)
+        r = relaxed_gradient(scene, _friction(pt, sigma), steps=steps)
         return {n: (r["dcrest"][n], [0.0, 0.0]) for n in NAMES}
 
     def pathwise(scene, pt, sigma, seed, seeds=32, steps=200):
-        r = pathwise_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "disorder": sigma}, seeds=seeds,
-                              seed=seed, steps=steps)
+        r = pathwise_gradient(scene, _friction(pt, sigma), seeds=seeds, seed=seed, steps=steps)
         return {n: (r["dcrest"][n], r["dcrest_sem"][n]) for n in NAMES}
 
     def score(scene, pt, sigma, seed, seeds=64, batches=4, tau=0.05, steps=150):
         per = seeds // batches
-        runs = [score_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "tau": tau}, seeds=per,
-                               seed=seed + 1000 * (b + 1), steps=steps) for b in range(batches)]
+        runs = [score_gradient(scene, _friction(pt), tau=tau, seeds=per, seed=seed + 1000 * (b + 1), steps=steps)
+                for b in range(batches)]
         out = {}
         for n in NAMES:
             a = np.array([r["dcrest"][n] for r in runs])
@@ -199,8 +203,7 @@ def estimators():
         return out
 
     def coupled(scene, pt, sigma, seed, seeds=64, tau=0.05, steps=150):
-        r = coupled_gradient(scene, {**pt, "mu_wall": pt["mu_floor"], "tau": tau}, seeds=seeds, seed=seed,
-                             steps=steps, names=NAMES)
+        r = coupled_gradient(scene, _friction(pt), tau=tau, seeds=seeds, seed=seed, steps=steps, names=NAMES)
         pick = lambda d, n: [d["width_mm"][n], d["height_mm"][n]]
         return {n: (pick(r["dcrest"], n), pick(r["dcrest_sem"], n)) for n in NAMES}
 

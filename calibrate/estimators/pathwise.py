@@ -43,6 +43,7 @@ import numpy as np
 
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
+from jaxca.coefficients import Friction, flat
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from calibrate.judge import rule_for
 from jaxca.twin.gravity import soft_crest_any_mm
@@ -69,7 +70,7 @@ def _estimator(scene, steps: int):
         def crest(th):
             @jax.checkpoint
             def body(p, s_next):
-                q = relaxed_friction_step(p, th, solid, detach_forces=True, disordered=True)
+                q = relaxed_friction_step(p, th["friction"], solid, detach_forces=True, disordered=True)
                 return s_next + (q - jax.lax.stop_gradient(q)), None
 
             p_t, _ = jax.lax.scan(body, occ0.astype(jnp.float32), hard)
@@ -83,13 +84,12 @@ def _estimator(scene, steps: int):
     return jax.jit(jax.vmap(member, in_axes=(0, None)))
 
 
-def pathwise_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=32, seed=0, steps=200):
+def pathwise_gradient(scene, friction: Friction, *, target: Target = EXPERIMENT, seeds=32, seed=0, steps=200):
     """Straight-through estimate of d(crest)/d(mu) and d(loss)/d(mu) on the exact disordered CA.
 
     Args:
       scene: a static 2D or 3D scene (no lift schedule), e.g. the calibration cylinder.
-      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``disorder`` (sigma > 0; missing ones take the
-        measured values and sigma 0.2).
+      friction: the coefficients and the disorder width (scalars, a :class:`jaxca.Friction`; sigma > 0).
       seeds: members (keys ``ensemble_keys(seed, seeds)``, the judge's keys).
       steps: horizon (static); a member not settled by then is counted in ``unsettled``.
 
@@ -102,15 +102,16 @@ def pathwise_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds
         raise ValueError(f"the pathwise estimator needs >= 2 seeds (for its standard error), got {seeds}")
     if steps < 2:
         raise ValueError(f"the pathwise estimator needs steps >= 2 (to tell a settled member), got {steps}")
-    p = resolve_params(scene, rule_for(scene, True), {"disorder": 0.2, **params}, 1)
-    theta = {k: v[0] for k, v in p.items()}
-    if not float(theta["disorder"]) > 0:
+    p = resolve_params(scene, rule_for(scene, True), {"friction": friction}, 1)
+    theta = jax.tree.map(lambda v: v[0], p)
+    if not float(theta["friction"].sigma) > 0:
         raise ValueError("the pathwise estimator needs a disorder width sigma > 0 (at 0 its slide tests are steps)")
     wh, dw, dh, settled = _estimator(scene, int(steps))(ensemble_keys(seed, seeds), theta)
     wh = np.asarray(wh, np.float64)
     W, H = (float(v) for v in wh.mean(axis=0))
     lw, lh = (float(v) for v in jax.grad(loss, argnums=(0, 1))(W, H, target))
     dcrest, sem, grad = {}, {}, {}
+    dw, dh = flat(dw), flat(dh)
     for n in NAMES:
         a, b = np.asarray(dw[n], np.float64), np.asarray(dh[n], np.float64)
         dcrest[n] = [float(a.mean()), float(b.mean())]

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
+from jaxca.coefficients import Friction, flat
 from jaxca.engine import resolve_params
 from jaxca.twin.gravity import soft_crest_any_mm
 from jaxca.twin.friction import check_relaxable, relaxed_friction_run
@@ -39,7 +40,8 @@ from calibrate.estimators.score import stochastic_rule_for
 @functools.lru_cache(maxsize=16)
 def _estimator(scene, steps: int, detach_forces: bool, disordered: bool = False):
     def crest(theta):
-        p = relaxed_friction_run(scene, theta, steps, detach_forces=detach_forces, disordered=disordered)
+        p = relaxed_friction_run(scene, theta["friction"], steps, tau=theta.get("tau"), detach_forces=detach_forces,
+                                 disordered=disordered)
         w, h = soft_crest_any_mm(p)
         return jnp.stack([w, h]), jnp.sum(p)
 
@@ -54,17 +56,16 @@ def _estimator(scene, steps: int, detach_forces: bool, disordered: bool = False)
     return jax.jit(fn)
 
 
-def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=150, detach_forces=False,
-                     exact_crest=None):
-    """Loss and its gradient in ``params`` through the relaxed model.
+def relaxed_gradient(scene, friction: Friction, tau=None, *, target: Target = EXPERIMENT, steps=150,
+                     detach_forces=False, exact_crest=None):
+    """Loss and its gradient in the coefficients (and tau) through the relaxed model.
 
     Args:
       scene: a static scene (no lift schedule), e.g. the cylinder.
-      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (scalars;
-        missing ones take the measured values and tau = 0.1); or, with a
-        ``disorder`` entry (sigma) and no ``tau``, the twin of the
-        disordered rule, whose temperature follows from sigma
-        (:func:`jaxca.twin.friction.exceed_prob`).
+      friction: the coefficients (scalars, a :class:`jaxca.Friction`).
+      tau: the twin's temperature (grain weights, > 0); ``None`` runs the
+        twin of the disordered rule, whose temperature follows from
+        ``friction.sigma`` (:func:`jaxca.twin.friction.exceed_prob`).
       steps: horizon (static; one compilation per horizon).
       exact_crest: optional ``(width_mm, height_mm)`` measured on the exact
         CA.  Given, the loss and its residual are those of this crest and
@@ -75,16 +76,19 @@ def relaxed_gradient(scene, params: dict, *, target: Target = EXPERIMENT, steps=
     Returns:
       ``{"grad": {name: value}, "dcrest": {name: [d width, d height]}
       (the relaxed Jacobian, mm per unit), "loss", "width_mm",
-      "height_mm" (the relaxed crest), "mass"}``.
+      "height_mm" (the relaxed crest), "mass"}``, names those of
+      :func:`jaxca.coefficients.flat` (the friction fields, and ``tau``).
     """
     check_relaxable(scene)
-    disordered = "disorder" in params and "tau" not in params
-    p = resolve_params(scene, rule_for(scene, True) if disordered else stochastic_rule_for(scene), params, 1)
-    theta = {k: v[0] for k, v in p.items()}
+    disordered = tau is None
+    rule = rule_for(scene, True) if disordered else stochastic_rule_for(scene)
+    p = resolve_params(scene, rule, {"friction": friction, **({} if disordered else {"tau": tau})}, 1)
+    theta = jax.tree.map(lambda v: v[0], p)
     use_ext = exact_crest is not None
     ext = jnp.asarray(exact_crest if use_ext else (0.0, 0.0), jnp.float32)
     value, crest, mass, g, rows = _estimator(scene, int(steps), bool(detach_forces), disordered)(theta, target, ext,
                                                                                                   use_ext)
+    g, rows = flat(g), [flat(r) for r in rows]
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": float(crest[0]),
             "dcrest": {k: [float(rows[0][k]), float(rows[1][k])] for k in g},
             "height_mm": float(crest[1]), "loss": float(value), "mass": float(mass)}

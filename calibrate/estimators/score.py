@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
+from jaxca.coefficients import Friction, flat
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.metrics import crest_mm
 from jaxca.rules.friction import STOCHASTIC_FRICTION
@@ -80,27 +81,30 @@ def _estimator(scene, steps: int):
     return jax.jit(value_and_grads)
 
 
-def score_gradient(scene, params: dict, *, target: Target = EXPERIMENT, seeds=256, seed=0, steps=150):
-    """Estimate d(loss of the ensemble-mean crest)/d(params).
+def score_gradient(scene, friction: Friction, tau=0.1, *, target: Target = EXPERIMENT, seeds=256, seed=0, steps=150):
+    """Estimate d(loss of the ensemble-mean crest)/d(coefficients, tau).
 
     Args:
       scene: the cylinder scene (static), 2D or 3D (the 3D crest width is
         the mean deposit diameter).
-      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (scalars).
+      friction: the coefficients (scalars, a :class:`jaxca.Friction`; sigma 0).
+      tau: the random decisions' temperature, grain weights (> 0).
       seeds: ensemble size (>= 2, for the leave-one-out baseline).
       steps: fixed horizon of every run (static).
 
     Returns:
       ``{"grad": {name: value}, "dcrest": {name: [dE[w], dE[h]]}, "width_mm",
       "height_mm", "loss"}``, the crest figures being the ensemble means of
-      the stochastic model (derivatives in mm per unit).
+      the stochastic model (derivatives in mm per unit), names those of
+      :func:`jaxca.coefficients.flat`.
     """
     if seeds < 2:
         raise ValueError(f"the score-function estimator needs >= 2 seeds, got {seeds}")
-    p = resolve_params(scene, stochastic_rule_for(scene), params, 1)
-    theta = {k: v[0] for k, v in p.items()}
+    p = resolve_params(scene, stochastic_rule_for(scene), {"friction": friction, "tau": tau}, 1)
+    theta = jax.tree.map(lambda v: v[0], p)
     keys = ensemble_keys(seed, seeds)
     g, rows, (W, H) = _estimator(scene, int(steps))(theta, keys, target)
+    g, rows = flat(g), [flat(r) for r in rows]
     W, H = float(W), float(H)
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss(W, H, target),
             "dcrest": {k: [float(rows[0][k]), float(rows[1][k])] for k in g}}

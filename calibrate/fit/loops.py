@@ -29,6 +29,7 @@ import optax
 
 from calibrate.judge import crest_at
 from calibrate.loss import loss
+from jaxca.coefficients import Friction
 
 BOUNDS = {"mu_grain": (0.1, 1.5), "mu_floor": (0.1, 1.5), "mu_wall": (0.1, 1.5)}
 """Box the fit searches, per coefficient (the range of the paper's Table 4
@@ -53,6 +54,11 @@ class TraceRow(NamedTuple):
     def from_flat(cls, row, names, loss, edge_hit):
         n = len(names)
         return cls(dict(zip(names, row[:n])), row[n], row[n + 1], row[n + 2], loss, edge_hit)
+
+
+def as_friction(mus) -> Friction:
+    """A list of coefficient dicts (``disorder`` the width sigma) as one batched :class:`jaxca.Friction`."""
+    return Friction.stack([Friction(**{("sigma" if k == "disorder" else k): v for k, v in m.items()}) for m in mus])
 
 
 def to_mu(theta, names) -> dict:
@@ -254,7 +260,7 @@ def ask_tell_loop(ask: Callable, tell: Callable, rounds, names, *, target, seeds
     best, rows, times, members, cum = None, [], [], 0, []
     for r in range(rounds):
         cands, x = ask(r)
-        ev = crest_at(cands, seeds=seeds, seed=seed, scene=scene, stop_at_edge=True)
+        ev = crest_at(as_friction(cands), seeds=seeds, seed=seed, scene=scene, stop_at_edge=True)
         members += ev["members"]
         cum.append(members)
         ls = np.where(ev["edge_hit"] > 0, np.inf, loss(ev["width_mm"], ev["height_mm"], target))

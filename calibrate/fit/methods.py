@@ -46,7 +46,8 @@ import numpy as np
 import optax
 
 from calibrate.judge import crest_at, default_scene
-from calibrate.fit.loops import BOUNDS, TraceRow, adam_loop, ask_tell_loop, from_mu, saved_iterations, to_mu
+from calibrate.fit.loops import (BOUNDS, TraceRow, adam_loop, as_friction, ask_tell_loop, from_mu, saved_iterations,
+                                 to_mu)
 from calibrate.loss import loss
 from calibrate.estimators.relaxed import relaxed_gradient
 from calibrate.fit.result import FitResult
@@ -56,7 +57,7 @@ from calibrate.targets import EXPERIMENT, Target
 from jaxca.lattice import CELL_MM
 from jaxca.paper import MEASURED_MU
 from jaxca.scenes import Scene
-from jaxca.rules.friction import check_disorder, check_mu
+from jaxca.coefficients import Friction, check_field
 
 __all__ = ["DISORDER", "cma_fit", "grid_fit", "newton_fit", "reachability_warning", "relaxed_fit", "score_fit",
            "validate"]
@@ -107,9 +108,9 @@ def _start(names, start, bounded=True, disorder=None):
         raise ValueError(f"start names {unknown}; a start gives only {list(MU_NAMES)} (the disorder is its own argument)")
     base = dict(MEASURED_MU, **(start or {}))
     for k, v in base.items():
-        check_mu(k, v)
+        check_field(k, v)
     if disorder is not None:
-        check_disorder(disorder)
+        check_field("sigma", disorder)
         base["disorder"] = float(disorder)
     for n in names if bounded else ():
         lo, hi = BOUNDS[n]
@@ -181,7 +182,7 @@ def validate(mu, target, validate_seeds, seed, scene):
     ``height_mm`` (``mean``, ``sem``), ``seeds``, ``edge_hit_fraction``,
     ``settled_fraction`` and ``error_mm`` against the target.
     """
-    check = crest_at([mu], seeds=validate_seeds, seed=seed + 1, scene=scene)
+    check = crest_at(as_friction([mu]), seeds=validate_seeds, seed=seed + 1, scene=scene)
     exact = {
         "width_mm": {"mean": float(check["width_mm"][0]), "sem": float(check["width_sem"][0])},
         "height_mm": {"mean": float(check["height_mm"][0]), "sem": float(check["height_sem"][0])},
@@ -340,7 +341,7 @@ def score_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, st
     scene = scene or default_scene()
 
     def estimate(mu, tau_k, k):
-        return score_gradient(scene, {**mu, "tau": tau_k}, target=target, seeds=seeds, seed=seed + 7919 * k,
+        return score_gradient(scene, Friction(**mu), tau=tau_k, target=target, seeds=seeds, seed=seed + 7919 * k,
                               steps=steps)
 
     run = adam_loop("score", estimate, names, base, iters=iters, lr=lr, tau=tau, checkpoint=checkpoint,
@@ -385,10 +386,10 @@ def relaxed_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, 
 
     def estimate(mu, tau_k, k):
         if not exact_residual:
-            return relaxed_gradient(scene, {**mu, "tau": tau_k}, target=target, steps=steps)
-        ev = crest_at([mu], seeds=check_seeds, seed=seed + 2, scene=scene)
+            return relaxed_gradient(scene, Friction(**mu), tau=tau_k, target=target, steps=steps)
+        ev = crest_at(as_friction([mu]), seeds=check_seeds, seed=seed + 2, scene=scene)
         ext = (float(ev["width_mm"][0]), float(ev["height_mm"][0]))
-        r = relaxed_gradient(scene, {**mu, "tau": tau_k}, target=target, steps=steps, exact_crest=ext)
+        r = relaxed_gradient(scene, Friction(**mu), tau=tau_k, target=target, steps=steps, exact_crest=ext)
         # progress and the trajectory show the exact crest the loss was taken on
         return dict(r, width_mm=ext[0], height_mm=ext[1], edge_hit=float(ev["edge_hit"][0]))
 
@@ -549,7 +550,7 @@ def newton_fit(target: Target = EXPERIMENT, names=("mu_grain", "mu_floor"), *, s
         mu = dict(base, **{n: float(v) for n, v in zip(names, x)})
         cands, pairs = _fd_candidates(mu, names, h, central=near)
         n_seeds = seeds if near else coarse
-        ev = crest_at(cands, seeds=n_seeds, seed=seed, scene=scene, stop_at_edge=True)
+        ev = crest_at(as_friction(cands), seeds=n_seeds, seed=seed, scene=scene, stop_at_edge=True)
         members += ev["members"]
         cum.append(members)
         c = (float(ev["width_mm"][0]), float(ev["height_mm"][0]))

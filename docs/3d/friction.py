@@ -12,7 +12,7 @@ import os
 import time
 
 from calibrate.judge import default_scene
-from jaxca import FRICTION, metrics, plotting, scenes, simulate
+from jaxca import FRICTION, Friction, metrics, plotting, scenes, simulate
 from jaxca.rules import FRICTION3D
 from jaxca.paper import CREST_MM, MEASURED_MU, SIM_II_MM
 
@@ -38,7 +38,8 @@ def main():
     rows = {"scene": {"name": scene.name, "shape": list(scene.shape), "grains": int(scene.n_grains)},
             "target_mm": TARGET, "paper_sim2_mm": PAPER_SIM2}
     t = time.perf_counter()
-    measured = simulate(scene, FRICTION3D, seeds=SEEDS, seed=11, params=MEASURED_MU, max_steps=3000, progress=True)
+    measured = simulate(scene, FRICTION3D, seeds=SEEDS, seed=11, params={"friction": Friction()}, max_steps=3000,
+                        progress=True)
     rows["measured_mu"] = {"mu": MEASURED_MU, **crest_row(measured, SEEDS, time.perf_counter() - t)}
     profiles = [("3D friction, measured mu", *metrics.radial_profile_mm(measured.occ))]
     fit_path = os.path.join(OUT, "fit", "fit.json")
@@ -46,7 +47,8 @@ def main():
         with open(fit_path) as fh:
             mu = json.load(fh)["mu"]
         t = time.perf_counter()
-        fitted = simulate(scene, FRICTION3D, seeds=SEEDS, seed=12, params=mu, max_steps=3000, progress=True)
+        fitted = simulate(scene, FRICTION3D, seeds=SEEDS, seed=12, params={"friction": Friction.from_dict(mu)},
+                          max_steps=3000, progress=True)
         rows["fitted_mu"] = {"mu": mu, **crest_row(fitted, SEEDS, time.perf_counter() - t)}
         profiles.append((f"3D friction, 3D fit (mu {mu['mu_grain']:.2f} / {mu['mu_floor']:.2f})",
                          *metrics.radial_profile_mm(fitted.occ)))

@@ -8,12 +8,13 @@ import json
 import os
 
 from calibrate.judge import crest_at, default_scene
+from jaxca import Friction
 
 MU_GRAIN = [0.50, 0.52, 0.54, 0.56, 0.60, 0.65]
 
 
 def main():
-    ev = crest_at([{"mu_grain": m, "mu_floor": 0.43} for m in MU_GRAIN], seeds=8, seed=5, scene=default_scene(3),
+    ev = crest_at(Friction(mu_grain=MU_GRAIN, mu_floor=0.43), seeds=8, seed=5, scene=default_scene(3),
                   stop_at_edge=True)
     rows = [dict(mu_grain=m, width=float(w), wsem=float(ws), height=float(h), hsem=float(hs))
             for m, w, ws, h, hs in zip(MU_GRAIN, ev["width_mm"], ev["width_sem"], ev["height_mm"], ev["height_sem"])]

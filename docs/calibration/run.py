@@ -12,6 +12,7 @@ import sys
 
 from calibrate.cli import main
 from calibrate.judge import crest_at
+from jaxca import Friction
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -26,7 +27,7 @@ def fit(name, *argv):
 
 
 def synthetic(mg, mf):
-    ev = crest_at([{"mu_grain": mg, "mu_floor": mf}], seeds=256, seed=11)
+    ev = crest_at(Friction(mu_grain=mg, mu_floor=mf), seeds=256, seed=11)
     return float(ev["width_mm"][0]), float(ev["height_mm"][0])
 
 

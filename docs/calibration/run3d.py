@@ -33,7 +33,9 @@ import numpy as np
 
 from calibrate.cli import main
 from calibrate.fit import DISORDER
+from calibrate.fit.loops import as_friction
 from calibrate.judge import crest_at, default_scene
+from jaxca import Friction
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TRUTH = {"mu_grain": 0.6, "mu_floor": 0.3}
@@ -57,7 +59,7 @@ def brief(d):
 
 
 def synthetic():
-    ev = crest_at([TRUTH], seeds=64, seed=11, scene=default_scene(3), disorder=DISORDER)
+    ev = crest_at(Friction(**TRUTH, sigma=DISORDER), seeds=64, seed=11, scene=default_scene(3))
     w, h = float(ev["width_mm"][0]), float(ev["height_mm"][0])
     d = fit("synthetic3d_060_030", "--target-width-mm", str(w), "--target-height-mm", str(h))
     rng, err = d["uncertainty"], d["exact"]["error_mm"]
@@ -72,7 +74,7 @@ def profile():
     with open(os.path.join(HERE, "real3d_newton", "fit.json")) as fh:
         d = json.load(fh)
     xs = np.round(np.arange(0.43, 0.5601, 0.01), 3)
-    ev = crest_at([dict(d["mu"], mu_grain=float(x)) for x in xs], seeds=8, seed=21, scene=default_scene(3))
+    ev = crest_at(as_friction([d["mu"]]).replace(mu_grain=xs), seeds=8, seed=21, scene=default_scene(3))
     w, h = ev["width_mm"], ev["height_mm"]
     inside = (np.abs(w - 155.0) <= 3.5) & (np.abs(h - 30.0) <= 3.5)
     return {"mu": d["mu"], "mu_grain": xs.tolist(), "seeds": 8, "width_mm": w.tolist(),
@@ -84,7 +86,7 @@ def sigma():
     out = {}
     for sig in (0.1, 0.2, 0.3):
         gs = (0.44, 0.48, 0.52)
-        ev = crest_at([{"mu_grain": g} for g in gs], seeds=8, seed=3, scene=default_scene(3), disorder=sig)
+        ev = crest_at(Friction(mu_grain=gs, sigma=sig), seeds=8, seed=3, scene=default_scene(3))
         out[str(sig)] = {"mu_grain": list(gs), "width_mm": ev["width_mm"].tolist(),
                          "width_sem": ev["width_sem"].tolist(), "height_mm": ev["height_mm"].tolist(),
                          "height_sem": ev["height_sem"].tolist(), "wall_s": ev["wall_s"]}

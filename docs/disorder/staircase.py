@@ -20,6 +20,7 @@ import numpy as np
 
 from calibrate.judge import crest_at, default_scene, small_scene
 from jaxca.lattice import CELL_MM
+from jaxca.coefficients import Friction
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.plotting import plt  # matplotlib with the Agg backend
 
@@ -43,8 +44,7 @@ def sweep(name, scene, grids=GRIDS):
     grid = grids[name]
     runs = []
     for s in SIGMAS:
-        mus = [{**MEASURED_MU, name: float(m)} for m in grid]
-        ev = crest_at(mus, seeds=SEEDS, seed=0, scene=scene, disorder=None if s == 0 else s, progress=True)
+        ev = crest_at(Friction(sigma=s).replace(**{name: grid}), seeds=SEEDS, seed=0, scene=scene, progress=True)
         run = {"sigma": s, "width_mm": ev["width_mm"].tolist(), "width_sem": ev["width_sem"].tolist(),
                "height_mm": ev["height_mm"].tolist(), "height_sem": ev["height_sem"].tolist(),
                "edge_hit": ev["edge_hit"].tolist(), "settled": ev["settled"].tolist(), "wall_s": ev["wall_s"],

@@ -17,6 +17,7 @@ import numpy as np
 
 from calibrate.estimators.gradcheck import GRID_2D
 from calibrate.judge import crest_at, default_scene
+from jaxca import Friction
 from jaxca.twin.friction import relaxed_friction_run
 from jaxca.twin.gravity import soft_crest_mm
 
@@ -28,15 +29,15 @@ SEEDS = 64
 
 def main():
     scene = default_scene()
-    runs = {T: jax.jit(lambda th, T=T: soft_crest_mm(relaxed_friction_run(scene, th, T, disordered=True)))
+    runs = {T: jax.jit(lambda fr, T=T: soft_crest_mm(relaxed_friction_run(scene, fr, T, disordered=True)))
             for T in HORIZONS}
     rows = []
     t0 = time.perf_counter()
     for sigma in SIGMAS:
-        pts = [{**p, "mu_wall": p["mu_floor"]} for p in GRID_2D]
-        ev = crest_at(pts, seeds=SEEDS, scene=scene, disorder=sigma)
-        for i, p in enumerate(pts):
-            th = {k: jnp.float32(v) for k, v in {**p, "disorder": sigma}.items()}
+        pts = [Friction(p["mu_grain"], p["mu_floor"], p["mu_floor"], sigma) for p in GRID_2D]
+        ev = crest_at(Friction.stack(pts), seeds=SEEDS, scene=scene)
+        for i, (p, fr) in enumerate(zip(GRID_2D, pts)):
+            th = jax.tree.map(jnp.float32, fr)
             row = {"sigma": sigma, "point": {k: p[k] for k in ("mu_grain", "mu_floor")},
                    "exact": [float(ev["width_mm"][i]), float(ev["height_mm"][i])],
                    "exact_sem": [float(ev["width_sem"][i]), float(ev["height_sem"][i])],

@@ -48,6 +48,8 @@ class Result:
       edge_hit: bool ``(B,)`` a grain reached a side edge of the domain at
         some step: the domain was too small and the crest is unreliable.
       mass0, mass: grain counts before and after, ``(B,)``.
+      params: the run's traced parameters, ``{name: (B,) array}`` (the
+        friction rule's ``friction`` a :class:`jaxca.coefficients.Friction` of them).
       wall_s: wall-clock seconds of the run (compile included on first use).
     """
 
@@ -178,8 +180,9 @@ def simulate(
         parts = []
         for a in range(0, n, size):  # members are independent: a chunk runs exactly as it would in one run
             b = min(a + size, n)
-            occ, keys_, *pp = place([occ0[a:b], keys[a:b]] + [p[k][a:b] for k in sorted(p)], b - a, devices)
-            p_ = dict(zip(sorted(p), pp))
+            leaves, tree = jax.tree.flatten(p)
+            occ, keys_, *pp = place([occ0[a:b], keys[a:b]] + [v[a:b] for v in leaves], b - a, devices)
+            p_ = jax.tree.unflatten(tree, pp)
             occ, t, last_move, edge_hit, _ = run_to_rest(scene, rule, stop_at_edge, occ, keys_, p_, max_steps,
                                                          chunk, progress, crop)
             parts.append((occ[:b - a], int(t), np.asarray(last_move)[:b - a], np.asarray(edge_hit)[:b - a]))
@@ -193,7 +196,7 @@ def simulate(
         scene=scene, rule=rule, occ=occ, steps=steps,
         settle_step=last_move + 1, settled=settled,
         edge_hit=edge_hit, mass0=occ0.sum(axis=spatial),
-        mass=occ.sum(axis=spatial), params={k: np.asarray(v) for k, v in p.items()},
+        mass=occ.sum(axis=spatial), params=jax.tree.map(np.asarray, p),
         wall_s=wall,
     )
 

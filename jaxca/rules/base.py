@@ -108,8 +108,8 @@ class Rule(abc.ABC):
         """Default values of :attr:`param_names` (none for gravity-only rules)."""
         return {}
 
-    def check_param(self, name, value) -> None:
-        """Validate a traced parameter outside jit (``ValueError`` if bad)."""
+    def check_param(self, name, value):
+        """Validate a traced parameter outside jit and return it (``ValueError`` if bad)."""
         raise ValueError(f"rule {self.name!r} has no parameter {name!r}")
 
     @abc.abstractmethod

@@ -59,10 +59,12 @@ Move indices: the gravity rule's moves first (2D: 1 down, 2 lower left,
 Moore rule, bit for bit (the Moore rule's random bits come first in the
 layout, see :func:`jaxca.engine.bit_layout`).
 
-Traced parameters: ``mu_grain`` (grain on grain), ``mu_floor`` (grain on the
-floor or another solid below it), ``mu_wall`` (grain pressed against a solid
-side cell; only used where the scene has solid cells), and ``tau`` (grain
-weights) for the random decision.  A 2D scene parameter ``tilt_deg`` (the
+Traced parameters: ``friction``, one :class:`jaxca.coefficients.Friction`
+(``mu_grain``, grain on grain; ``mu_floor``, grain on the floor or another
+solid below it; ``mu_wall``, grain pressed against a solid side cell, read
+only where the scene has solid cells; ``sigma``, the disorder width, read
+only by the disordered rule), and ``tau`` (grain weights) for the random
+decision.  A 2D scene parameter ``tilt_deg`` (the
 tilt-test scene) turns the weight into ``(cos theta, sin theta)``
 components; the cubic lattice has no tilt test or glued cells (a clear
 error).
@@ -78,7 +80,7 @@ import numpy as np
 
 from jaxca.forces import PUSH_K, _shift_x, directions, force_pass, offset
 from jaxca.lattice import grouped, neighbour, scan_x
-from jaxca.paper import MEASURED_MU
+from jaxca.coefficients import Friction
 from jaxca.rules.base import Rule, materialise
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
@@ -89,27 +91,8 @@ U_BITS = 16
 """Random bits per cell and horizontal axis of the ``"random"`` decision."""
 
 
-MAX_DISORDER = 3.0
-"""Largest disorder width sigma accepted.  The normal xi is cut at |xi| <= 5.29 (23-bit uniforms), which
-keeps the mean factor within 5e-4 of 1 up to sigma 2 and 0.99 at 3 (0.94 at 4, refused); from sigma 1 such
-fields also leave sites nearly frictionless and some members cycling (docs/friction-model.md section 11)."""
-
 DISORDER_U_BITS = 23
 """Bits of a site's uniform (the high 23 of its quenched word): u = (n + 1/2) / 2^23, exact in float32."""
-
-
-def _first_bad(v, ok):
-    """The first offending value of an array check, for a one-line message."""
-    bad = np.asarray(v, float)[~ok] if np.ndim(v) else np.asarray([v], float)
-    return f"{bad.reshape(-1)[0]:g}" + (f" (and {bad.size - 1} more)" if bad.size > 1 else "")
-
-
-def check_disorder(value):
-    """Raise ``ValueError`` unless every disorder width sigma is finite and in [0, MAX_DISORDER]."""
-    v = np.asarray(value, dtype=float)
-    ok = np.isfinite(v) & (v >= 0) & (v <= MAX_DISORDER)
-    if not np.all(ok):
-        raise ValueError(f"disorder (sigma) must be finite and in [0, {MAX_DISORDER:g}], got {_first_bad(v, ok)}")
 
 
 def disorder_factor(site, sigma):
@@ -129,14 +112,6 @@ def disorder_factor(site, sigma):
     xi = jnp.where(upper, -jax.scipy.special.ndtri(1.0 - u), jax.scipy.special.ndtri(jnp.where(upper, 0.5, u)))
     sigma = jnp.asarray(sigma, jnp.float32)
     return jnp.exp(sigma * xi - 0.5 * sigma * sigma)
-
-
-def check_mu(name, value):
-    """Raise ``ValueError`` unless every value is finite and >= 0."""
-    v = np.asarray(value, dtype=float)
-    ok = np.isfinite(v) & (v >= 0)
-    if not np.all(ok):
-        raise ValueError(f"{name} must be finite and >= 0, got {_first_bad(v, ok)}")
 
 
 CARRY_TOL = 1e-5
@@ -283,7 +258,7 @@ class FrictionRule(Rule):
         their push for the Eq. 1 test (docs/friction-model.md section 6a);
         ``False`` gives the rule without it, for comparison.
       disordered: quenched friction disorder (docs/friction-model.md section
-        11): the traced parameter ``disorder`` (sigma >= 0) scales each
+        11): the traced ``Friction.sigma`` (>= 0) scales each
         site's base-contact mu by :func:`disorder_factor`, a mean-1
         log-normal drawn once per member and site from the member's key.
         At sigma = 0 the rule is the one without disorder, bit for bit.
@@ -330,23 +305,27 @@ class FrictionRule(Rule):
 
     @property
     def param_names(self):
-        return (("mu_grain", "mu_floor", "mu_wall") + (("tau",) if self.decide == "random" else ())
-                + (("disorder",) if self.disordered else ()))
+        return ("friction",) + (("tau",) if self.decide == "random" else ())
 
     def default_params(self):
-        return dict(MEASURED_MU, **({"tau": 0.1} if self.decide == "random" else {}),
-                    **({"disorder": 0.0} if self.disordered else {}))
+        return {"friction": Friction(), **({"tau": 0.1} if self.decide == "random" else {})}
 
     def check_param(self, name, value):
         if name == "tau":
             v = np.asarray(value, dtype=float)
             ok = np.isfinite(v) & (v > 0)
             if not np.all(ok):
-                raise ValueError(f"tau must be finite and > 0, got {_first_bad(v, ok)}")
-        elif name == "disorder":
-            check_disorder(value)
-        else:
-            check_mu(name, value)
+                bad = np.asarray(v, float)[~ok] if v.ndim else v.reshape(1)
+                raise ValueError(f"tau must be finite and > 0, got {bad.reshape(-1)[0]:g}")
+            return value
+        if not isinstance(value, Friction):
+            raise ValueError(f"the friction rule's coefficients are one jaxca.Friction (e.g. params={{'friction':"
+                             f" jaxca.Friction(mu_grain=0.9)}}), got {type(value).__name__}")
+        value.check()
+        if not self.disordered and np.any(np.asarray(value.sigma) != 0):
+            raise ValueError(f"sigma > 0 needs the disordered rule (jaxca.rules.with_disorder({self.name!r}));"
+                             f" the {self.name!r} rule has no friction disorder")
+        return value
 
     def forces(self, ctx):
         p = ctx.params
@@ -356,11 +335,12 @@ class FrictionRule(Rule):
         if "tilt_deg" in p:
             th = jnp.deg2rad(p["tilt_deg"])
             weight = (jnp.cos(th), jnp.sin(th))
+        fr = p["friction"]
         f = force_pass(
-            ctx.occ, ctx.solid, p["mu_grain"], p["mu_floor"],
-            p["mu_wall"] if ctx.solid is not None else None,
+            ctx.occ, ctx.solid, fr.mu_grain, fr.mu_floor,
+            fr.mu_wall if ctx.solid is not None else None,
             weight=weight, glued=ctx.glued, k=self.push_k,
-            mu_factor=disorder_factor(ctx.site, p["disorder"]) if self.disordered else None,
+            mu_factor=disorder_factor(ctx.site, fr.sigma) if self.disordered else None,
         )
         if self.step_thrust:
             # Eq. 1 on a step (docs section 6a): the grain's own weight
@@ -581,10 +561,10 @@ STOCHASTIC_FRICTION3D = FrictionRule.build("friction3d-stochastic", MOORE3D, "ra
 """:data:`FRICTION3D` with random slide decisions (32 extra bits per cell: x low, y high)."""
 
 FRICTION_DISORDER = FrictionRule.build("friction-disorder", MOORE, disordered=True)
-""":data:`FRICTION` with quenched friction disorder: the traced parameter ``disorder`` (sigma, default 0)."""
+""":data:`FRICTION` with quenched friction disorder, of width ``Friction.sigma`` (traced)."""
 
 FRICTION3D_DISORDER = FrictionRule.build("friction3d-disorder", MOORE3D, disordered=True)
-""":data:`FRICTION3D` with quenched friction disorder (sigma ``disorder``, default 0)."""
+""":data:`FRICTION3D` with quenched friction disorder, of width ``Friction.sigma`` (traced)."""
 
 
 

@@ -9,8 +9,8 @@ weights)::
 
     fire = sigmoid((E - tol) / tau)
 
-or, for the disordered rule (``disordered=True``, parameter ``disorder`` =
-sigma instead of tau), the probability that the disordered threshold is
+or, for the disordered rule (``disordered=True``, ``Friction.sigma``
+instead of tau), the probability that the disordered threshold is
 exceeded (:func:`exceed_prob`, docs/relaxation.md section 10), so the
 temperature follows from sigma.
 
@@ -312,20 +312,32 @@ def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
     return pi, beta, fire
 
 
-def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False,
+def _temperature(friction, tau, disordered):
+    """The width of every relaxed test: ``friction.sigma`` for the disordered twin, else ``tau`` (one required)."""
+    if disordered:
+        if tau is not None:
+            raise ValueError("the disordered twin's temperature is friction.sigma; give no tau")
+        return friction.sigma
+    if tau is None:
+        raise ValueError("the relaxed friction step needs a temperature tau (or disordered=True and friction.sigma)")
+    return tau
+
+
+def relaxed_friction_step(p, friction, solid=None, *, tau=None, k=PUSH_K, step_thrust=True, detach_forces=False,
                           disordered=False):
     """One relaxed step of the friction rule: ``p -> p'`` (mass-exact to rounding).
 
     Args:
       p: float ``(nz, nx)`` occupancy probabilities (0 on solid cells).
-      params: ``mu_grain``, ``mu_floor``, ``mu_wall``, ``tau`` (traced
-        scalars; tau in grain weights, > 0), or with ``disorder`` instead of
-        ``tau`` the disorder width sigma.
+      friction: a :class:`jaxca.Friction` of traced scalars (``sigma`` read
+        only with ``disordered``).
+      tau: the temperature of every relaxed test, grain weights, > 0
+        (traced scalar; not with ``disordered``).
       disordered: static; the twin of the disordered rule
         (:data:`jaxca.rules.FRICTION_DISORDER`): every slide test and the
         carried-stack gate become the probability that the disordered
         threshold is exceeded (:func:`exceed_prob`, :func:`gate_prob`), so
-        the temperature follows from sigma and there is no ``tau``.
+        the temperature follows from ``friction.sigma`` and there is no ``tau``.
       solid: bool numpy ``(nz, nx)`` or ``None`` (static).
       detach_forces: static; differentiate the loads and forces only
         through mu, not through the state (the value is unchanged).  This
@@ -338,11 +350,10 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     approximates beyond the 2D twin.
     """
     if p.ndim == 3:
-        return _relaxed_friction_step3d(p, params, solid, k=k, step_thrust=step_thrust, detach_forces=detach_forces,
-                                        disordered=disordered)
-    mu_g, mu_f = params["mu_grain"], params["mu_floor"]
-    temp = params["disorder"] if disordered else params["tau"]
-    mu_w = params.get("mu_wall", mu_f)
+        return _relaxed_friction_step3d(p, friction, solid, tau=tau, k=k, step_thrust=step_thrust,
+                                        detach_forces=detach_forces, disordered=disordered)
+    mu_g, mu_f, mu_w = friction.mu_grain, friction.mu_floor, friction.mu_wall
+    temp = _temperature(friction, tau, disordered)
     nz, nx = p.shape
     sol = None if solid is None or not np.any(solid) else np.asarray(solid, bool)
     sol_f = jnp.zeros_like(p) if sol is None else jnp.asarray(sol, p.dtype)
@@ -498,7 +509,7 @@ def _prefer_prob(diff, resist, temp, disordered):
     return jnp.where(soft, jax.scipy.special.ndtr(jnp.where(soft, diff, 0.0) / w), hard)
 
 
-def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=True, detach_forces=False,
+def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, step_thrust=True, detach_forces=False,
                              disordered=False):
     """One relaxed step of :data:`jaxca.rules.FRICTION3D` on a cubic lattice ``(nz, nx, ny)`` (mass-exact).
 
@@ -566,9 +577,8 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     flags as :func:`relaxed_friction_step`.  Not relaxed: glued cells and
     the tilt test (the exact 3D rule has neither).
     """
-    mu_g, mu_f = params["mu_grain"], params["mu_floor"]
-    temp = params["disorder"] if disordered else params["tau"]
-    mu_w = params.get("mu_wall", mu_f)
+    mu_g, mu_f, mu_w = friction.mu_grain, friction.mu_floor, friction.mu_wall
+    temp = _temperature(friction, tau, disordered)
     sol = None if solid is None or not np.any(solid) else np.asarray(solid, bool)
     sol_f = jnp.zeros_like(p) if sol is None else jnp.asarray(sol, p.dtype)
     fluxes = moore3d_flux(p, None if sol is None else jnp.asarray(sol))
@@ -695,18 +705,20 @@ def check_relaxable(scene):
         raise ValueError(f"scene {scene.name!r} (glued cells or tilt) is not relaxed; use the exact CA")
 
 
-def relaxed_friction_run(scene, params, steps: int, *, checkpoint: bool = True, p0=None, detach_forces=False,
-                         disordered=False):
+def relaxed_friction_run(scene, friction, steps: int, *, tau=None, checkpoint: bool = True, p0=None,
+                         detach_forces=False, disordered=False):
     """``steps`` relaxed friction steps from the scene's grains (``lax.scan``, checkpointed per step).
 
-    ``disordered`` (static): the twin of the disordered rule, sigma ``params["disorder"]``
-    (:func:`relaxed_friction_step`)."""
+    ``friction``, ``tau`` and ``disordered`` (static: the twin of the
+    disordered rule, its temperature ``friction.sigma``) as in
+    :func:`relaxed_friction_step`."""
     check_relaxable(scene)
     solid = scene.solid  # an all-False mask compiles no wall term (see relaxed_friction_step)
-    p = jnp.asarray(scene.init, jnp.result_type(params["mu_floor"], jnp.float32)) if p0 is None else p0
+    p = jnp.asarray(scene.init, jnp.result_type(friction.mu_floor, jnp.float32)) if p0 is None else p0
 
     def body(q, _):
-        return relaxed_friction_step(q, params, solid, detach_forces=detach_forces, disordered=disordered), None
+        return relaxed_friction_step(q, friction, solid, tau=tau, detach_forces=detach_forces,
+                                     disordered=disordered), None
 
     if checkpoint:
         body = jax.checkpoint(body)
