@@ -16,7 +16,7 @@ from calibrate.estimators.gradcheck import estimators, gradient_check, plot_chec
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
-from jaxca.cli import OneLineParser, _seed, run_main
+from jaxca.cli_common import OneLineParser, run_main, seed
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
@@ -25,7 +25,7 @@ from jaxca.rules.friction import check_disorder
 
 def _common_flags(sp, out_help):
     """--seed, --json, --out and --quiet, shared by the subcommands."""
-    sp.add_argument("--seed", type=_seed, default=0, help="base seed, in [0, 2**32)")
+    sp.add_argument("--seed", type=seed, default=0, help="base seed, in [0, 2**32)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.add_argument("--out", default=None, help=out_help)
     sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -311,7 +311,7 @@ def _settle_old(out, aside, done):
 
 
 def fit_interrupted(args):
-    """What Ctrl-C leaves of a fit (the last line :func:`jaxca.cli.run_main` prints)."""
+    """What Ctrl-C leaves of a fit (the last line :func:`jaxca.cli_common.run_main` prints)."""
     ck = os.path.join(args.out, "checkpoint.npz") if getattr(args, "out", None) else None
     if ck and args.method in ("relaxed", "score") and os.path.exists(ck):
         return f"the checkpoint of the last finished iteration is {ck}; run the same command with --resume to go on"

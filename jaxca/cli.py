@@ -2,14 +2,14 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import numpy as np
 
-from jaxca import compile_cache, metrics, scenes
+from jaxca import metrics, scenes
+from jaxca.cli_common import OneLineParser, nonneg_int, pos_int, run_main, seed
 from jaxca.engine import simulate, trajectory
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import check_file, prepare_dir, write_atomic, write_json
@@ -17,63 +17,6 @@ from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules import RULES, get_rule
 from jaxca.rules.friction import check_disorder, check_mu, with_disorder
 from jaxca.tilt import onset_angle
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """An argparse parser whose errors are one line and exit status 2."""
-
-    def error(self, message):  # one line, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def run_main(parser, argv, job, render, interrupted=None) -> int:
-    """Parse, run ``job(args) -> dict``, print JSON (``--json``) or ``render(args, out)``.
-
-    A ``ValueError`` or ``OSError`` becomes a one-line message and exit 2;
-    Ctrl-C a one-line message (``interrupted(args)``, if given, says what
-    was kept and how to go on) and exit 130.  Compiled runners are kept in
-    the persistent compilation cache (:mod:`jaxca.compile_cache`;
-    ``JAXCA_CACHE_DIR=off`` turns it off); a cache folder that cannot be
-    used is one line on stderr after a command that succeeded.
-    """
-    args = parser.parse_args(argv)
-    compile_cache.enable()
-    try:
-        out = job(args)
-    except (ValueError, OSError) as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        extra = interrupted(args) if interrupted else None
-        print(f"\n{parser.prog}: interrupted" + (f"; {extra}" if extra else "; no result was written"),
-              file=sys.stderr)
-        return 130
-    print(json.dumps(out, indent=2) if args.json else render(args, out))
-    if compile_cache.problem:
-        print(f"note: no compilation cache ({compile_cache.problem}; {compile_cache.ENV}=off silences this)",
-              file=sys.stderr)
-    return 0
-
-
-def _nonneg_int(s):
-    v = int(s)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
-def _seed(s):
-    v = int(s)
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2**32), got {v}")
-    return v
-
-
-def _pos_int(s):
-    v = int(s)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,13 +34,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rule", choices=sorted(RULES), default="moore",
                    help="neumann (Table 1), moore (Table 2; on a 3D scene the cubic-lattice rule moore3d), friction"
                         " (Section 4: Moore + H > mu N; on a 3D scene friction3d, H a 2-vector)")
-    s.add_argument("--seeds", type=_pos_int, default=None, help="ensemble size (default 256; not for the tilt scene)")
-    s.add_argument("--seed", type=_seed, default=0, help="base seed; member i uses fold_in(key(seed), i)")
-    s.add_argument("--width-cells", type=_pos_int, default=None,
+    s.add_argument("--seeds", type=pos_int, default=None, help="ensemble size (default 256; not for the tilt scene)")
+    s.add_argument("--seed", type=seed, default=0, help="base seed; member i uses fold_in(key(seed), i)")
+    s.add_argument("--width-cells", type=pos_int, default=None,
                    help="cylinder block width, cells of 3.5 mm (default 21 = 71.5 mm)")
-    s.add_argument("--height-cells", type=_pos_int, default=None,
+    s.add_argument("--height-cells", type=pos_int, default=None,
                    help="cylinder block height, cells of 3.5 mm (default 14 = 50 mm)")
-    s.add_argument("--domain-width-cells", type=_pos_int, default=None,
+    s.add_argument("--domain-width-cells", type=pos_int, default=None,
                    help="cylinder domain width in cells (default: block + 2 x height, the Moore run-out bound)")
     s.add_argument("--lift-speed", type=float, default=None,
                    help="cylinder pipe lift speed, rows per step (default: pipe removed at t = 0)")
@@ -114,8 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                         " 0 is the same rule bit for bit)")
     s.add_argument("--tilt-substrate", choices=("floor", "grain"), default=None,
                    help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
-    s.add_argument("--tilt-layers", type=_pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
-    s.add_argument("--max-steps", type=_nonneg_int, default=None, help="step cap (default 2000; not for the tilt"
+    s.add_argument("--tilt-layers", type=pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
+    s.add_argument("--max-steps", type=nonneg_int, default=None, help="step cap (default 2000; not for the tilt"
                    " scene, which finds its angle by bisection)")
     s.add_argument("--backend", choices=("dense", "packed"), default=None,
                    help="dense: any rule, one bool per cell; packed: neumann and moore only, 32 seeds per"
@@ -125,24 +68,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--animate", metavar="PATH", default=None,
                    help="write an animated GIF of member 0's run, step by step (2D: the section, mm axes; 3D: the"
                         " column heights in mm seen from above)")
-    s.add_argument("--animate-every", type=_pos_int, default=1, help="keep every N-th step in the animation")
+    s.add_argument("--animate-every", type=pos_int, default=1, help="keep every N-th step in the animation")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
     w = sub.add_parser("sweep", help="friction rule on the cylinder: crest against mu (one compiled run per sweep)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     w.add_argument("--param", action="append", metavar="NAME=START:STOP:NUM", default=None,
                    help="parameter to sweep, repeatable (default: mu_floor=0.1:1.2:12 and mu_grain=0.3:1.5:13)")
-    w.add_argument("--seeds", type=_pos_int, default=64, help="ensemble size per value")
-    w.add_argument("--seed", type=_seed, default=0, help="base seed (the same keys for every value)")
+    w.add_argument("--seeds", type=pos_int, default=64, help="ensemble size per value")
+    w.add_argument("--seed", type=seed, default=0, help="base seed (the same keys for every value)")
     w.add_argument("--mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="fixed mu_grain")
     w.add_argument("--mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="fixed mu_floor")
     w.add_argument("--mu-wall", type=float, default=MEASURED_MU["mu_wall"], help="fixed mu_wall")
     w.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
                    help="fixed quenched friction disorder sigma (default: none, the paper's rule); sweep it with"
                         " --param disorder=START:STOP:NUM")
-    w.add_argument("--width-cells", type=_pos_int, default=21, help="cylinder block width, cells")
-    w.add_argument("--height-cells", type=_pos_int, default=14, help="cylinder block height, cells")
-    w.add_argument("--max-steps", type=_nonneg_int, default=3000, help="step cap")
+    w.add_argument("--width-cells", type=pos_int, default=21, help="cylinder block width, cells")
+    w.add_argument("--height-cells", type=pos_int, default=14, help="cylinder block height, cells")
+    w.add_argument("--max-steps", type=nonneg_int, default=3000, help="step cap")
     w.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of width and height against mu")
     w.add_argument("--json", action="store_true", help="print one JSON object")
     w.add_argument("--quiet", action="store_true", help="no progress on stderr")
