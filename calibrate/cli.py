@@ -12,7 +12,7 @@ from calibrate import landscape
 from calibrate.judge import crest_at, default_scene, rule_for, small_scene
 from calibrate.fit import DISORDER, cma_fit, grid_fit, newton_fit, reachability_warning, relaxed_fit, score_fit
 from calibrate.fit.uncertainty import range_text
-from calibrate.estimators.gradcheck import estimators, gradient_check, plot_check, table
+from calibrate.estimators.gradcheck import check_settings, estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
@@ -203,13 +203,7 @@ def _landscape_text(args, out) -> str:
 
 
 def run_gradcheck(args) -> dict:
-    if not (np.isfinite(args.h) and 0 < args.h < 0.1):
-        raise ValueError(f"h must be in (0, 0.1), got {args.h}")
-    check_disorder(args.disorder)
-    if args.disorder <= 0:
-        raise ValueError(f"--disorder must be > 0 for the check (at 0 the crest is a staircase), got {args.disorder}")
-    if args.batch < 2 or args.max_seeds < args.batch:
-        raise ValueError(f"need --batch >= 2 and --max-seeds >= --batch, got {args.batch}, {args.max_seeds}")
+    check_settings(args.dim, sigma=args.disorder, h=args.h, batch=args.batch, max_seeds=args.max_seeds)
     only = [o.strip() for o in args.only.split(",") if o.strip()] if args.only is not None else None
     known = sorted(estimators())
     if only is not None and (not only or set(only) - set(known)):

@@ -1,7 +1,7 @@
 """Error against run time, and the stability suite: ``python -m calibrate report [--out DIR] [--quick]``.
 
-Measured on this machine, after warm-up, with ``block_until_ready`` (the
-exact runs block on their result):
+Measured on this machine (:func:`jaxca.timing.machine`), each time after a
+warm-up call and blocked on its result (:func:`jaxca.timing.timed`):
 
 1. **Exact ensemble**: standard error of crest width and height against the
    number of seeds, and wall time.
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import sys
 import time
 
@@ -44,6 +43,7 @@ from calibrate.targets import EXPERIMENT, Target
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
 from jaxca.paper import MEASURED_MU
+from jaxca.timing import machine, timed
 
 SMALL = small_scene()
 
@@ -53,21 +53,11 @@ QUICK = dict(seeds=(8, 32), taus=(1.0, 0.1), horizons=(60,), score_seeds=(4, 8),
              fit_scale=0.0)
 
 
-def _timed(fn, *a, **k):
-    fn(*a, **k)  # warm-up (compilation)
-    t = time.perf_counter()
-    out = fn(*a, **k)
-    jax.block_until_ready(out)
-    return out, time.perf_counter() - t
-
-
 def exact_sem(scene, mu, seeds_list, seed=0):
     rows = []
     for n in seeds_list:
-        crest_at([mu], seeds=n, seed=seed, scene=scene, max_steps=1)  # warm-up: compiles this ensemble size
-        t = time.perf_counter()
-        ev = crest_at([mu], seeds=n, seed=seed, scene=scene)  # returns numpy: blocked on the result
-        wall = time.perf_counter() - t
+        ev, wall = timed(lambda: crest_at([mu], seeds=n, seed=seed, scene=scene),  # warm-up: one step compiles
+                         warmup=lambda: crest_at([mu], seeds=n, seed=seed, scene=scene, max_steps=1))
         rows.append({"seeds": n, "width_mm": float(ev["width_mm"][0]), "width_sem": float(ev["width_sem"][0]),
                      "height_mm": float(ev["height_mm"][0]), "height_sem": float(ev["height_sem"][0]),
                      "wall_s": wall, "steps": int(ev["steps"])})
@@ -80,9 +70,9 @@ def relaxed_bias(scene, mu, taus, horizons, exact_ref):
         fwd = jax.jit(lambda th, T=T: jnp.stack(soft_crest_mm(relaxed_friction_run(scene, th, T))))
         for tau in taus:
             th = {k: jnp.float32(v) for k, v in {**mu, "tau": tau}.items()}
-            c, t_eval = _timed(fwd, th)
+            c, t_eval = timed(lambda: fwd(th))
             # The gradient the fits use (shares its compilation with them).
-            _, t_grad = _timed(relaxed_gradient, scene, {**mu, "tau": tau}, steps=T)
+            _, t_grad = timed(lambda: relaxed_gradient(scene, {**mu, "tau": tau}, steps=T))
             w, h = (float(v) for v in c)
             rows.append({"tau": tau, "steps": T, "width_mm": w, "height_mm": h,
                          "bias_width_mm": w - exact_ref[0], "bias_height_mm": h - exact_ref[1],
@@ -99,11 +89,10 @@ def score_error(scene, mu, seeds_list, batches, fd_seeds, target, tau=0.05, step
     rows = []
     for n in seeds_list:
         p = {**mu, "tau": tau}
-        score_gradient(scene, p, target=target, seeds=n, steps=steps)  # warm-up
-        t = time.perf_counter()
-        g = [score_gradient(scene, p, target=target, seeds=n, seed=100 + b, steps=steps)["grad"]["mu_floor"]
-             for b in range(batches)]
-        wall = (time.perf_counter() - t) / batches
+        g, wall = timed(lambda: [score_gradient(scene, p, target=target, seeds=n, seed=100 + b, steps=steps)
+                                 ["grad"]["mu_floor"] for b in range(batches)],
+                        warmup=lambda: score_gradient(scene, p, target=target, seeds=n, steps=steps))
+        wall /= batches
         g = np.asarray(g)
         rows.append({"seeds": n, "mean": float(g.mean()), "spread": float(g.std(ddof=1)),
                      "rmse_vs_fd": float(np.sqrt(np.mean((g - fd) ** 2))), "wall_s": wall})
@@ -329,12 +318,6 @@ def load_gradchecks(folder) -> dict:
     if not out:
         raise ValueError(f"{folder}: holds neither gradcheck_2d.json nor gradcheck_3d.json")
     return out
-
-
-def machine() -> dict:
-    return {"platform": platform.platform(), "python": platform.python_version(), "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()], "cpus": os.cpu_count(),
-            "summary": f"{os.cpu_count()} CPU cores, JAX {jax.__version__}, {jax.devices()[0].platform}"}
 
 
 def summary_md(rep) -> str:

@@ -22,18 +22,18 @@ measured in the same run:
   once on an empty compilation cache and once on the cache that run
   filled (:mod:`jaxca.compile_cache`).
 
-Timing: every jaxca case is called once to compile (warm-up), then timed
-over ``repeat`` calls, each blocked with ``jax.block_until_ready``; the
-best call is reported (the least disturbed by the machine's other work).
-NumPy cases are timed the same way.  A case's ``ratio`` is
-``cells_per_s / baseline_cells_per_s``.  No figure here is asserted by a
-test: tests only run ``--quick`` so the harness cannot rot.
+Timing (:func:`jaxca.timing.timed`): every jaxca case is called once to
+compile (warm-up), then timed over ``repeat`` calls, each blocked with
+``jax.block_until_ready``; the best call is reported (the least disturbed
+by the machine's other work).  NumPy cases are timed the same way, without
+the warm-up.  A case's ``ratio`` is ``cells_per_s / baseline_cells_per_s``.
+No figure here is asserted by a test: tests only run ``--quick`` so the
+harness cannot rot.
 """
 from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -46,6 +46,7 @@ import numpy as np
 from jaxca import baseline, engine, metrics, scenes
 from jaxca.engine import packed
 from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.timing import machine, machine_text, timed
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
 from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
@@ -60,21 +61,6 @@ QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1,
 def cylinder_scene():
     """The calibration's scene: the 21 x 14 cylinder with 42 free columns each side (14 x 105)."""
     return scenes.cylinder(21, 14, margin=42)
-
-
-def timed(fn, repeat=3, warmup=True):
-    """``(result, best seconds)`` of ``fn()`` after one warm-up call, each call blocked on its result.
-
-    NumPy calls skip the warm-up (``warmup=False``): there is nothing to compile.
-    """
-    if warmup:
-        jax.block_until_ready(fn())
-    best, out = np.inf, None
-    for _ in range(max(repeat, 1)):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return out, best
 
 
 def _init(scene, n):
@@ -283,12 +269,14 @@ def memory_case(cfg, say=print):
 SHARD_SCRIPT = """
 import json, jax, numpy as np
 from jaxca import engine
-from jaxca.bench import cylinder_scene, timed
+from jaxca.bench import cylinder_scene
+from jaxca.timing import timed
 from jaxca.rules import FRICTION, MOORE, MOORE3D
 sc, out = cylinder_scene(), {}
 for name, rule, n, steps, backend in (("friction", FRICTION, 1024, 4, "dense"), ("moore", MOORE, 4096, 40, "packed")):
     for devs in (jax.devices()[:1], jax.devices()):
-        res, wall = timed(lambda: engine.simulate(sc, rule, seeds=n, max_steps=steps, backend=backend, devices=devs))
+        res, wall = timed(lambda: engine.simulate(sc, rule, seeds=n, max_steps=steps, backend=backend, devices=devs),
+                          repeat=3)
         out[f"{name}/{len(devs)}"] = {"seeds": n, "steps": res.steps,
                                       "cells_per_s": n * int(np.prod(sc.shape)) * res.steps / wall}
 print(json.dumps(out))
@@ -347,13 +335,6 @@ def main_job_case(say=print):
     return out
 
 
-def machine():
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
-            "numpy": np.__version__, "devices": [str(d) for d in jax.devices()],
-            "device_kind": jax.devices()[0].device_kind}
-
-
 def run_bench(quick=False, progress=True):
     """Run every case; returns the JSON-ready dict (``cases`` holds one object per rule case)."""
     cfg = QUICK if quick else FULL
@@ -378,10 +359,8 @@ def run_bench(quick=False, progress=True):
 
 def markdown(rep) -> str:
     """The bench as Markdown: the machine, the rule table and the other measurements."""
-    m = rep["machine"]
-    lines = [f"Machine: {m['processor']}, {m['cpus']} CPUs, {m['platform']}; devices {', '.join(m['devices'])}; "
-             f"JAX {m['jax']}, NumPy {m['numpy']}, Python {m['python']}." + (" Quick run." if rep["quick"] else ""),
-             "", "| rule | backend | lattice | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
+    lines = [machine_text(rep["machine"]) + (" Quick run." if rep["quick"] else ""), "",
+             "| rule | backend | lattice | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
              "|---|---|---|---|---|---|---|---|"]
     for c in rep["cases"]:
         lattice = " x ".join(str(v) for v in c.get("shape", []))

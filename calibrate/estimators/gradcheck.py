@@ -54,6 +54,8 @@ import numpy as np
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.paper import MEASURED_MU
+from jaxca.rules.friction import check_disorder
+from jaxca.timing import timed
 
 NAMES = ("mu_grain", "mu_floor")
 QUANTITIES = ("width", "height")
@@ -160,14 +162,6 @@ def score_entry(v, sem, ref):
             "rel_err": float(abs(v - fd) / abs(fd)) if ref["scored"] else None}
 
 
-def _timed(fn, warm):
-    if not warm:
-        fn()  # warm-up: compile (once per estimator: mu and sigma are traced)
-    t = time.perf_counter()
-    r = fn()
-    return r, time.perf_counter() - t
-
-
 def estimators():
     """``{name: fn(scene, point, sigma, seed) -> {name: ([dW, dH], [semW, semH])}}`` (2D and 3D scenes)."""
     from calibrate.estimators.coupled import coupled_gradient
@@ -207,6 +201,25 @@ def estimators():
     return {"fd_small": fd_small, "score": score, "twin": twin, "pathwise": pathwise, "coupled": coupled}
 
 
+def check_settings(dim, *, sigma, h, batch, max_seeds):
+    """Raise a one-line ``ValueError`` unless :func:`gradient_check` can run with these settings.
+
+    ``dim`` 2 or 3; ``sigma`` a disorder width (:func:`jaxca.rules.friction.check_disorder`)
+    above 0 (at 0 the crest is a staircase in mu); ``h`` in (0, 0.1);
+    ``batch >= 2`` and ``max_seeds >= batch``.  Cheap: a caller checks
+    first, before it makes an output folder.
+    """
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+    check_disorder(sigma)
+    if sigma <= 0:
+        raise ValueError(f"the check needs a disorder width sigma > 0 (at 0 the crest is a staircase), got {sigma}")
+    if not (np.isfinite(h) and 0 < h < 0.1):
+        raise ValueError(f"h must be in (0, 0.1), got {h}")
+    if batch < 2 or max_seeds < batch:
+        raise ValueError(f"need batch >= 2 and max_seeds >= batch, got {batch}, {max_seeds}")
+
+
 def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_seeds=512, seed=0,
                    target: Target = EXPERIMENT, scene=None, only=None, reuse=None, progress=True) -> dict:
     """Run the check (module docstring); returns a JSON-able dict: ``rows``, ``summary``, ``default``.
@@ -217,14 +230,7 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
     earlier result (its JSON); its reference is reused when it was made with the same scene, points,
     sigma, h and seeds, and so are the columns of its estimators that are not run again.
     """
-    if dim not in (2, 3):
-        raise ValueError(f"dim must be 2 or 3, got {dim!r}")
-    if not (0 < sigma) or not np.isfinite(sigma):
-        raise ValueError(f"the check needs a disorder width sigma > 0, got {sigma}")
-    if not (np.isfinite(h) and 0 < h < 0.1):
-        raise ValueError(f"h must be in (0, 0.1), got {h}")
-    if batch < 2 or max_seeds < batch:
-        raise ValueError(f"need batch >= 2 and max_seeds >= batch, got {batch}, {max_seeds}")
+    check_settings(dim, sigma=sigma, h=h, batch=batch, max_seeds=max_seeds)
     scene = scene or (default_scene() if dim == 2 else small_scene(3))
     points = list(points or (GRID_2D if dim == 2 else POINTS_3D))
     ests = estimators()
@@ -262,7 +268,8 @@ def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_se
     for i, pt in enumerate(points):
         got = {}
         for name, fn in ests.items():
-            got[name], dt = _timed(lambda: fn(scene, pt, sigma, est_seed), warm=i > 0)
+            # Warm-up (compilation) at the first point only: mu and sigma are traced.
+            got[name], dt = timed(lambda: fn(scene, pt, sigma, est_seed), warmup=i == 0)
             costs[name].append(dt)
         say(f"point {i + 1}/{len(points)} {pt}: " + ", ".join(f"{k} {costs[k][-1]:.1f} s" for k in ests))
         for n in NAMES:
