@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from calibrate import landscape
+from calibrate import bench, landscape
 from calibrate.judge import crest_at, default_scene, rule_for, small_scene
 from calibrate.fit import DISORDER, cma_fit, grid_fit, newton_fit, reachability_warning, relaxed_fit, score_fit
 from calibrate.fit.uncertainty import range_text
@@ -16,7 +16,7 @@ from calibrate.estimators.gradcheck import check_settings, estimators, gradient_
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
-from jaxca.cli_common import OneLineParser, run_main, seed
+from jaxca.cli_common import OneLineParser, add_report_flags, report_job, run_main, seed
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
@@ -131,7 +131,17 @@ def build_parser():
                     " and gradient checks again (seconds; the report says so)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
     rp.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    b = sub.add_parser("bench", help="the main job (calibrate fit) timed end to end, in fresh processes",
+                       description="Runs python -m calibrate fit twice in fresh processes, on an empty and on a warm"
+                       " compilation cache, and says where its time goes (start-up, first iteration, iterations,"
+                       " validation). The CA's own figures are python -m jaxca bench.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_report_flags(b, "a small fit (the small 2D scene, one iteration) instead of the main job", "main_job")
     return p
+
+
+run_bench = report_job(bench.run_bench, bench.markdown, "main_job")
+"""``calibrate bench``: :func:`calibrate.bench.run_bench`, written to --out DIR as main_job.json and main_job.md."""
 
 
 def run_report(args) -> dict:
@@ -446,4 +456,6 @@ def main(argv=None) -> int:
         return run_main(parser, argv, run_report, _report_text)
     if args.command == "landscape":
         return run_main(parser, argv, run_landscape, _landscape_text)
+    if args.command == "bench":
+        return run_main(parser, argv, run_bench, lambda a, out: bench.markdown(out))
     return run_main(parser, argv, run_fit, _text, fit_interrupted)

@@ -1,4 +1,4 @@
-"""The benchmark harness: ``python -m jaxca bench [--json] [--quick] [--out DIR]``.
+"""The benchmark harness of the CA: ``python -m jaxca bench [--json] [--quick] [--out DIR]``.
 
 Everything is measured in one run, on this machine, against baselines
 measured in the same run:
@@ -17,10 +17,11 @@ measured in the same run:
 * **Compute only what is needed**: the wall term's and the force pass's
   cost, settling detection (steps run against steps needed) and the domain
   sized from the rule's run-out bound instead of a fixed margin.
-* **The main job** (``python -m calibrate fit``, the README's default
-  calibration) end to end, in a fresh process, and where its time goes:
-  once on an empty compilation cache and once on the cache that run
-  filled (:mod:`jaxca.compile_cache`).
+* **Sharding** (not with ``--quick``): ``simulate`` on one and on two CPU
+  devices, in a fresh process.
+
+The calibration's main job is timed end to end by the calibration
+package's own bench, not here (docs/performance.md).
 
 Timing (:func:`jaxca.timing.timed`): every jaxca case is called once to
 compile (warm-up), then timed over ``repeat`` calls, each blocked with
@@ -36,7 +37,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 
 import jax
@@ -53,9 +53,9 @@ from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
             seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16, 64), friction3d_steps=8, repeat=3,
-            relaxed_steps=150, settle_seeds=1024, main_job=True)
+            relaxed_steps=150, settle_seeds=1024, sharding=True)
 QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), seeds_3d=(1, 8), steps_3d=3,
-             friction3d_seeds=(2,), friction3d_steps=2, repeat=1, relaxed_steps=20, settle_seeds=64, main_job=False)
+             friction3d_seeds=(2,), friction3d_steps=2, repeat=1, relaxed_steps=20, settle_seeds=64, sharding=False)
 
 
 def cylinder_scene():
@@ -296,45 +296,6 @@ def sharding_case(say=print, devices=2):
     return {"devices": devices, "runs": out}
 
 
-def _main_job_once(cache):
-    """One ``python -m calibrate fit`` in a fresh process with the compilation cache at ``cache``: its figures."""
-    with tempfile.TemporaryDirectory() as d:
-        t = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-m", "calibrate", "fit", "--out", d, "--quiet"],
-                              capture_output=True, text=True, env=dict(os.environ, JAXCA_CACHE_DIR=cache))
-        wall = time.perf_counter() - t
-        if proc.returncode != 0:
-            raise RuntimeError(f"the main job failed: {proc.stderr.strip()[-500:]}")
-        with open(os.path.join(d, "fit.json")) as fh:
-            fit = json.load(fh)
-    its = fit.get("iteration_wall_s") or []
-    return {"wall_s": wall, "fit_wall_s": fit["wall_s"], "startup_and_import_s": wall - fit["wall_s"],
-            "first_iteration_s": its[0] if its else None, "iterations_s": its[-1] if its else None,
-            "validation_s": fit["wall_s"] - its[-1] if its else None, "iterations": fit.get("iterations"),
-            "mu": fit.get("mu")}
-
-
-def main_job_case(say=print):
-    """``python -m calibrate fit`` in a fresh process, and where its time goes.
-
-    Run twice: first on an empty compilation cache (a machine's first run:
-    every runner compiled), then again on the cache the first run filled
-    (:mod:`jaxca.compile_cache`, every later run).  The top-level figures
-    are the first run's; ``warm`` holds the second's, and both must find
-    the same mu (a cached executable is the compiled one).
-    """
-    with tempfile.TemporaryDirectory() as cache:
-        cold = _main_job_once(cache)
-        warm = _main_job_once(cache)
-    if warm["mu"] != cold["mu"]:
-        raise RuntimeError(f"the main job found {warm['mu']} on a warm cache but {cold['mu']} on an empty one")
-    out = {"name": "main-job", "command": "python -m calibrate fit", **cold, "warm": warm}
-    say(f"  main job: {cold['wall_s']:.1f} s end to end (fit {cold['fit_wall_s']:.1f} s; first iteration, with "
-        f"compilation, {cold['first_iteration_s']:.1f} s; validation {cold['validation_s']:.1f} s); "
-        f"{warm['wall_s']:.1f} s on a warm compilation cache")
-    return out
-
-
 def run_bench(quick=False, progress=True):
     """Run every case; returns the JSON-ready dict (``cases`` holds one object per rule case)."""
     cfg = QUICK if quick else FULL
@@ -348,11 +309,9 @@ def run_bench(quick=False, progress=True):
     say("compute only what is needed:")
     rep["needs"] = needs_cases(cfg, say)
     rep["memory"] = memory_case(cfg, say)
-    if cfg["main_job"]:
+    if cfg["sharding"]:
         say("sharding over CPU devices (simulate, fresh process):")
         rep["sharding"] = sharding_case(say)
-        say("main job:")
-        rep["main_job"] = main_job_case(say)
     rep["wall_s"] = time.perf_counter() - t0
     return rep
 
@@ -404,14 +363,5 @@ def markdown(rep) -> str:
                  for k in ("friction", "moore")]
         lines += ["", f"`simulate` on 1 and {d} CPU devices (forced host devices, one process): "
                       + "; ".join(parts) + "."]
-    if rep.get("main_job"):
-        j = rep["main_job"]
-        lines += ["", f"Main job (`{j['command']}`): {j['wall_s']:.1f} s end to end: start-up and imports "
-                      f"{j['startup_and_import_s']:.1f} s, first iteration (compilation included) "
-                      f"{j['first_iteration_s']:.1f} s, all {j['iterations']} iterations {j['iterations_s']:.1f} s, "
-                      f"validation {j['validation_s']:.1f} s (compiling every runner: an empty compilation cache)."
-                      + (f" Again with the compilation cache the first run filled: {j['warm']['wall_s']:.1f} s (first "
-                         f"iteration {j['warm']['first_iteration_s']:.1f} s, validation "
-                         f"{j['warm']['validation_s']:.1f} s), the same mu." if j.get("warm") else "")]
     lines.append(f"\nBench wall time {rep['wall_s']:.0f} s.")
     return "\n".join(lines) + "\n"

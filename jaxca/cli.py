@@ -2,17 +2,16 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
 import numpy as np
 
 from jaxca import metrics, scenes
-from jaxca.cli_common import OneLineParser, nonneg_int, pos_int, run_main, seed
+from jaxca.cli_common import OneLineParser, add_report_flags, nonneg_int, pos_int, report_job, run_main, seed
 from jaxca.engine import simulate, trajectory
 from jaxca.engine.memory import check_fits
-from jaxca.outputs import check_file, prepare_dir, write_atomic, write_json
+from jaxca.outputs import check_file
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules import RULES, get_rule
 from jaxca.rules.friction import check_disorder, check_mu, with_disorder
@@ -91,24 +90,17 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
     b = sub.add_parser("bench", help="benchmark harness: jaxca against batched NumPy, measured in one run",
+                       description="Times the exact CA, its NumPy baselines and the relaxed model on this machine;"
+                       " the end-to-end timing of the calibration is its own package's bench (docs/performance.md).",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    b.add_argument("--quick", action="store_true", help="small ensembles and few steps, no main job (about 1 min)")
-    b.add_argument("--out", metavar="DIR", default=None, help="also write DIR/bench.json and DIR/bench.md")
-    b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_report_flags(b, "small ensembles and few steps, no sharding case (about 1 min)", "bench")
     return p
 
 
 def run_bench(args) -> dict:
-    from jaxca import bench
+    from jaxca import bench  # deferred: only the bench reads the NumPy baselines and the twin
 
-    if args.out:
-        prepare_dir(args.out)
-    rep = bench.run_bench(quick=args.quick, progress=not args.quiet)
-    if args.out:
-        write_json(os.path.join(args.out, "bench.json"), rep)
-        write_atomic(os.path.join(args.out, "bench.md"), bench.markdown(rep))
-    return rep
+    return report_job(bench.run_bench, bench.markdown, "bench")(args)
 
 
 def _parse_range(text):

@@ -5,15 +5,19 @@ their parsers from :class:`OneLineParser` and run every command through
 :func:`run_main`, so bad input is one line on stderr and exit status 2
 everywhere, and Ctrl-C one line and exit status 130.  :func:`seed`,
 :func:`pos_int` and :func:`nonneg_int` are ``type=`` callables for
-``add_argument``.
+``add_argument``; :func:`add_report_flags` and :func:`report_job` make a
+command that measures something and writes ``DIR/<stem>.json`` and
+``DIR/<stem>.md`` (the benchmarks).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from jaxca import compile_cache
+from jaxca.outputs import prepare_dir, write_atomic, write_json
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -74,3 +78,30 @@ def seed(s):
     if not 0 <= v < 2**32:
         raise argparse.ArgumentTypeError(f"must be in [0, 2**32), got {v}")
     return v
+
+
+def add_report_flags(sp, quick_help, stem):
+    """``--quick``, ``--out DIR`` (writes ``DIR/<stem>.json`` and ``.md``), ``--json`` and ``--quiet``."""
+    sp.add_argument("--quick", action="store_true", help=quick_help)
+    sp.add_argument("--out", metavar="DIR", default=None, help=f"also write DIR/{stem}.json and DIR/{stem}.md")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+    sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def report_job(measure, markdown, stem):
+    """A ``job`` for :func:`run_main` over :func:`add_report_flags`' flags.
+
+    ``measure(quick=, progress=) -> dict`` is run after ``--out DIR`` is
+    made and proved writable; the dict goes to ``DIR/<stem>.json`` and
+    ``markdown(dict)`` to ``DIR/<stem>.md``.
+    """
+    def job(args) -> dict:
+        if args.out:
+            prepare_dir(args.out)
+        rep = measure(quick=args.quick, progress=not args.quiet)
+        if args.out:
+            write_json(os.path.join(args.out, f"{stem}.json"), rep)
+            write_atomic(os.path.join(args.out, f"{stem}.md"), markdown(rep))
+        return rep
+
+    return job

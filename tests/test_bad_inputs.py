@@ -80,6 +80,7 @@ CLI_CASES = [
     ("gradcheck-out", "calibrate", ["gradcheck", "--out", "/proc/no/such"], "cannot write"),
     ("report-out", "calibrate", ["report", "--quick", "--out", "{kept}/report.json"], "not a folder"),
     ("bench-out", "jaxca", ["bench", "--quick", "--out", "{kept}/fit.png"], "not a folder"),
+    ("main-job-bench-out", "calibrate", ["bench", "--quick", "--out", "{kept}/fit.png"], "not a folder"),
     ("plot-ext", "jaxca", ["simulate", "--plot", "{tmp}/pile.jpg"], "must end in .png"),
     ("plot-dir", "jaxca", ["simulate", "--plot", "{tmp}"], "must end in .png"),
     ("plot-folder", "jaxca", ["simulate", "--plot", "{kept}/fit.png/pile.png"], "is not a folder"),

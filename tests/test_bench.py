@@ -1,10 +1,14 @@
-"""The benchmark harness runs (``--quick``) and reports what it claims; no timing is asserted."""
+"""The benchmark harnesses run (``--quick``) and report what they claim; no timing is asserted.
+
+``python -m jaxca bench`` times the CA; ``python -m calibrate bench`` the main job end to end.
+"""
 import json
 import math
 import os
 
 import pytest
 
+from calibrate.cli import main as calibrate_main
 from jaxca.cli import main
 
 pytestmark = pytest.mark.slow  # the quick bench times every case (the slow tier)
@@ -39,10 +43,28 @@ def test_bench_quick_json_and_files(tmp_path, capsys):
     assert "| friction3d | dense | 14 x 49 x 49 | 2 | 2 |" in md and "Best against best" in md
 
 
-def test_bench_help_lists_flags(capsys):
-    try:
-        main(["bench", "--help"])
-    except SystemExit as e:
-        assert e.code == 0
+@pytest.mark.parametrize("cli", [main, calibrate_main], ids=["jaxca", "calibrate"])
+def test_bench_help_lists_flags(cli, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli(["bench", "--help"])
+    assert e.value.code == 0
     out = capsys.readouterr().out
     assert "--quick" in out and "--json" in out and "--out" in out
+
+
+def test_main_job_bench_quick_json_and_files(tmp_path, capsys):
+    """A small fit twice in fresh processes (an empty, then a warm compilation cache): its figures add up."""
+    assert calibrate_main(["bench", "--quick", "--json", "--quiet", "--out", str(tmp_path)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    j = rep["main_job"]
+    assert rep["quick"] and rep["machine"]["jax"] and j["command"].startswith("python -m calibrate fit --small")
+    for run in (j, j["warm"]):
+        assert run["wall_s"] > run["fit_wall_s"] > 0
+        assert math.isclose(run["startup_and_import_s"], run["wall_s"] - run["fit_wall_s"])
+        assert 0 < run["first_iteration_s"] <= run["iterations_s"] <= run["fit_wall_s"]
+        assert run["iterations"] == 1
+    assert j["warm"]["mu"] == j["mu"]
+    with open(os.path.join(tmp_path, "main_job.json")) as fh:
+        assert json.load(fh)["main_job"] == j
+    md = open(os.path.join(tmp_path, "main_job.md")).read()
+    assert "Main job (`python -m calibrate fit --small" in md and "Quick run." in md
