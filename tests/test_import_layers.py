@@ -1,4 +1,10 @@
-"""The import graph of jaxca/ and calibrate/ has no cycle (imports inside functions included).
+"""The import graph of jaxca/ and calibrate/ has no cycle, and jaxca/ never reaches up to calibrate/.
+
+No cycle: imports inside functions included.  No upward dependency: no
+module of jaxca/ imports calibrate, and none names it in a string its code
+uses (a subprocess's ``-m calibrate``, ``"calibrate"`` in an argv list,
+``import_module("calibrate.fit")``, a script run by ``python -c``); prose
+that only documents (docstrings, comments) may name it.
 
 Run as a script (``python tests/test_import_layers.py``) to print the layers:
 layer 0 imports no module of the project, layer k only modules of lower
@@ -11,6 +17,7 @@ from __future__ import annotations
 
 import ast
 import pathlib
+import re
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -108,6 +115,58 @@ def layers(g) -> dict[str, int]:
 
 def test_no_import_cycle():
     assert cycles(graph()) == []
+
+
+def test_jaxca_imports_nothing_of_calibrate():
+    g = graph()
+    up = {m: sorted(w for w in g[m] if w.split(".")[0] == "calibrate") for m in g if m.split(".")[0] == "jaxca"}
+    assert {m: w for m, w in up.items() if w} == {}
+
+
+NAMES_CALIBRATE = re.compile(r"(?<![\w.])calibrate(?![\w])")
+"""The package's name as a word of its own: ``calibrate``, ``calibrate.fit``, ``-m calibrate`` (not "calibrated")."""
+
+
+def strings_naming(source: str, pattern=NAMES_CALIBRATE) -> list[tuple[int, str]]:
+    """``(line, text)`` of every string in the code ``source`` that matches ``pattern``, by line.
+
+    A string that stands alone as a statement (a module's, class's,
+    function's or attribute's docstring) documents and is not counted;
+    every other string is, f-strings' parts included.
+    """
+    tree = ast.parse(source)
+    prose = {id(node.value) for node in ast.walk(tree)
+             if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)}
+    return sorted((node.lineno, node.value) for node in ast.walk(tree)
+                  if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in prose
+                  and pattern.search(node.value))
+
+
+def test_jaxca_names_calibrate_in_no_string():
+    """No subprocess command, argv list, module name or script string of jaxca/ reaches calibrate/."""
+    found = {str(path.relative_to(ROOT)): hits for path in sorted((ROOT / "jaxca").rglob("*.py"))
+             if (hits := strings_naming(path.read_text()))}
+    assert found == {}
+
+
+PROBE = '''"""Timed against :mod:`calibrate.fit` (documentation only)."""
+import importlib, subprocess, sys
+X = 1
+"""An attribute docstring naming calibrate."""
+def f(d):
+    """python -m calibrate fit, documented."""
+    subprocess.run([sys.executable, "-m", "calibrate", "fit"])
+    subprocess.run(f"{sys.executable} -m calibrate fit --out {d}", shell=True)
+    importlib.import_module("calibrate.judge")
+    note = "calibrated and calibration are other words"
+    return {"command": "python -m calibrate fit", "script": "from calibrate import bench"}
+'''
+"""Every way a module names the package in code, and the prose that may (:func:`strings_naming`'s own test)."""
+
+
+def test_the_string_check_sees_what_it_must():
+    """An argv list, an f-string command, a module name, a dict value and a script are found; prose is not."""
+    assert [line for line, _ in strings_naming(PROBE)] == [7, 8, 9, 11, 11]
 
 
 def main():
