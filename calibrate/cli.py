@@ -8,15 +8,15 @@ import sys
 
 import numpy as np
 
-from calibrate import landscape
+from calibrate import bench, landscape
 from calibrate.judge import crest_at, default_scene, rule_for, small_scene
 from calibrate.fit import DISORDER, cma_fit, grid_fit, newton_fit, reachability_warning, relaxed_fit, score_fit
 from calibrate.fit.uncertainty import range_text
-from calibrate.estimators.gradcheck import estimators, gradient_check, plot_check, table
+from calibrate.estimators.gradcheck import check_settings, estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
-from jaxca.cli import OneLineParser, _seed, run_main
+from jaxca.cli_common import OneLineParser, add_report_flags, report_job, run_main, seed
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
@@ -25,7 +25,7 @@ from jaxca.coefficients import Friction, check_field
 
 def _common_flags(sp, out_help):
     """--seed, --json, --out and --quiet, shared by the subcommands."""
-    sp.add_argument("--seed", type=_seed, default=0, help="base seed, in [0, 2**32)")
+    sp.add_argument("--seed", type=seed, default=0, help="base seed, in [0, 2**32)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.add_argument("--out", default=None, help=out_help)
     sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -131,7 +131,17 @@ def build_parser():
                     " and gradient checks again (seconds; the report says so)")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
     rp.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    b = sub.add_parser("bench", help="the main job (calibrate fit) timed end to end, in fresh processes",
+                       description="Runs python -m calibrate fit twice in fresh processes, on an empty and on a warm"
+                       " compilation cache, and says where its time goes (start-up, first iteration, iterations,"
+                       " validation). The CA's own figures are python -m jaxca bench.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_report_flags(b, "a small fit (the small 2D scene, one iteration) instead of the main job", "main_job")
     return p
+
+
+run_bench = report_job(bench.run_bench, bench.markdown, "main_job")
+"""``calibrate bench``: :func:`calibrate.bench.run_bench`, written to --out DIR as main_job.json and main_job.md."""
 
 
 def run_report(args) -> dict:
@@ -203,13 +213,7 @@ def _landscape_text(args, out) -> str:
 
 
 def run_gradcheck(args) -> dict:
-    if not (np.isfinite(args.h) and 0 < args.h < 0.1):
-        raise ValueError(f"h must be in (0, 0.1), got {args.h}")
-    check_field("sigma", args.disorder)
-    if args.disorder <= 0:
-        raise ValueError(f"--disorder must be > 0 for the check (at 0 the crest is a staircase), got {args.disorder}")
-    if args.batch < 2 or args.max_seeds < args.batch:
-        raise ValueError(f"need --batch >= 2 and --max-seeds >= --batch, got {args.batch}, {args.max_seeds}")
+    check_settings(args.dim, sigma=args.disorder, h=args.h, batch=args.batch, max_seeds=args.max_seeds)
     only = [o.strip() for o in args.only.split(",") if o.strip()] if args.only is not None else None
     known = sorted(estimators())
     if only is not None and (not only or set(only) - set(known)):
@@ -311,7 +315,7 @@ def _settle_old(out, aside, done):
 
 
 def fit_interrupted(args):
-    """What Ctrl-C leaves of a fit (the last line :func:`jaxca.cli.run_main` prints)."""
+    """What Ctrl-C leaves of a fit (the last line :func:`jaxca.cli_common.run_main` prints)."""
     ck = os.path.join(args.out, "checkpoint.npz") if getattr(args, "out", None) else None
     if ck and args.method in ("relaxed", "score") and os.path.exists(ck):
         return f"the checkpoint of the last finished iteration is {ck}; run the same command with --resume to go on"
@@ -452,4 +456,6 @@ def main(argv=None) -> int:
         return run_main(parser, argv, run_report, _report_text)
     if args.command == "landscape":
         return run_main(parser, argv, run_landscape, _landscape_text)
+    if args.command == "bench":
+        return run_main(parser, argv, run_bench, lambda a, out: bench.markdown(out))
     return run_main(parser, argv, run_fit, _text, fit_interrupted)

@@ -1,4 +1,4 @@
-"""The benchmark harness: ``python -m jaxca bench [--json] [--quick] [--out DIR]``.
+"""The benchmark harness of the CA: ``python -m jaxca bench [--json] [--quick] [--out DIR]``.
 
 Everything is measured in one run, on this machine, against baselines
 measured in the same run:
@@ -17,26 +17,26 @@ measured in the same run:
 * **Compute only what is needed**: the wall term's and the force pass's
   cost, settling detection (steps run against steps needed) and the domain
   sized from the rule's run-out bound instead of a fixed margin.
-* **The main job** (``python -m calibrate fit``, the README's default
-  calibration) end to end, in a fresh process, and where its time goes:
-  once on an empty compilation cache and once on the cache that run
-  filled (:mod:`jaxca.compile_cache`).
+* **Sharding** (not with ``--quick``): ``simulate`` on one and on two CPU
+  devices, in a fresh process.
 
-Timing: every jaxca case is called once to compile (warm-up), then timed
-over ``repeat`` calls, each blocked with ``jax.block_until_ready``; the
-best call is reported (the least disturbed by the machine's other work).
-NumPy cases are timed the same way.  A case's ``ratio`` is
-``cells_per_s / baseline_cells_per_s``.  No figure here is asserted by a
-test: tests only run ``--quick`` so the harness cannot rot.
+The calibration's main job is timed end to end by the calibration
+package's own bench, not here (docs/performance.md).
+
+Timing (:func:`jaxca.timing.timed`): every jaxca case is called once to
+compile (warm-up), then timed over ``repeat`` calls, each blocked with
+``jax.block_until_ready``; the best call is reported (the least disturbed
+by the machine's other work).  NumPy cases are timed the same way, without
+the warm-up.  A case's ``ratio`` is ``cells_per_s / baseline_cells_per_s``.
+No figure here is asserted by a test: tests only run ``--quick`` so the
+harness cannot rot.
 """
 from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import sys
-import tempfile
 import time
 
 import jax
@@ -47,35 +47,21 @@ from jaxca import baseline, engine, metrics, scenes
 from jaxca.engine import packed
 from jaxca.coefficients import Friction
 from jaxca.paper import CREST_MM, MEASURED_MU
+from jaxca.timing import machine, machine_text, timed
 from jaxca.twin.gravity import soft_crest_mm
 from jaxca.twin.friction import relaxed_friction_run
 from jaxca.rules import FRICTION, FRICTION3D, MOORE, MOORE3D
 
 FULL = dict(seeds=(1, 64, 1024, 4096), moore_steps=25, friction_steps=8, friction_seeds=(1, 64, 1024, 4096),
             seeds_3d=(1, 64, 256), steps_3d=10, friction3d_seeds=(1, 16, 64), friction3d_steps=8, repeat=3,
-            relaxed_steps=150, settle_seeds=1024, main_job=True)
+            relaxed_steps=150, settle_seeds=1024, sharding=True)
 QUICK = dict(seeds=(1, 64), moore_steps=10, friction_steps=2, friction_seeds=(1, 64), seeds_3d=(1, 8), steps_3d=3,
-             friction3d_seeds=(2,), friction3d_steps=2, repeat=1, relaxed_steps=20, settle_seeds=64, main_job=False)
+             friction3d_seeds=(2,), friction3d_steps=2, repeat=1, relaxed_steps=20, settle_seeds=64, sharding=False)
 
 
 def cylinder_scene():
     """The calibration's scene: the 21 x 14 cylinder with 42 free columns each side (14 x 105)."""
     return scenes.cylinder(21, 14, margin=42)
-
-
-def timed(fn, repeat=3, warmup=True):
-    """``(result, best seconds)`` of ``fn()`` after one warm-up call, each call blocked on its result.
-
-    NumPy calls skip the warm-up (``warmup=False``): there is nothing to compile.
-    """
-    if warmup:
-        jax.block_until_ready(fn())
-    best, out = np.inf, None
-    for _ in range(max(repeat, 1)):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return out, best
 
 
 def _init(scene, n):
@@ -284,12 +270,14 @@ def memory_case(cfg, say=print):
 SHARD_SCRIPT = """
 import json, jax, numpy as np
 from jaxca import engine
-from jaxca.bench import cylinder_scene, timed
+from jaxca.bench import cylinder_scene
+from jaxca.timing import timed
 from jaxca.rules import FRICTION, MOORE, MOORE3D
 sc, out = cylinder_scene(), {}
 for name, rule, n, steps, backend in (("friction", FRICTION, 1024, 4, "dense"), ("moore", MOORE, 4096, 40, "packed")):
     for devs in (jax.devices()[:1], jax.devices()):
-        res, wall = timed(lambda: engine.simulate(sc, rule, seeds=n, max_steps=steps, backend=backend, devices=devs))
+        res, wall = timed(lambda: engine.simulate(sc, rule, seeds=n, max_steps=steps, backend=backend, devices=devs),
+                          repeat=3)
         out[f"{name}/{len(devs)}"] = {"seeds": n, "steps": res.steps,
                                       "cells_per_s": n * int(np.prod(sc.shape)) * res.steps / wall}
 print(json.dumps(out))
@@ -309,52 +297,6 @@ def sharding_case(say=print, devices=2):
     return {"devices": devices, "runs": out}
 
 
-def _main_job_once(cache):
-    """One ``python -m calibrate fit`` in a fresh process with the compilation cache at ``cache``: its figures."""
-    with tempfile.TemporaryDirectory() as d:
-        t = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-m", "calibrate", "fit", "--out", d, "--quiet"],
-                              capture_output=True, text=True, env=dict(os.environ, JAXCA_CACHE_DIR=cache))
-        wall = time.perf_counter() - t
-        if proc.returncode != 0:
-            raise RuntimeError(f"the main job failed: {proc.stderr.strip()[-500:]}")
-        with open(os.path.join(d, "fit.json")) as fh:
-            fit = json.load(fh)
-    its = fit.get("iteration_wall_s") or []
-    return {"wall_s": wall, "fit_wall_s": fit["wall_s"], "startup_and_import_s": wall - fit["wall_s"],
-            "first_iteration_s": its[0] if its else None, "iterations_s": its[-1] if its else None,
-            "validation_s": fit["wall_s"] - its[-1] if its else None, "iterations": fit.get("iterations"),
-            "mu": fit.get("mu")}
-
-
-def main_job_case(say=print):
-    """``python -m calibrate fit`` in a fresh process, and where its time goes.
-
-    Run twice: first on an empty compilation cache (a machine's first run:
-    every runner compiled), then again on the cache the first run filled
-    (:mod:`jaxca.compile_cache`, every later run).  The top-level figures
-    are the first run's; ``warm`` holds the second's, and both must find
-    the same mu (a cached executable is the compiled one).
-    """
-    with tempfile.TemporaryDirectory() as cache:
-        cold = _main_job_once(cache)
-        warm = _main_job_once(cache)
-    if warm["mu"] != cold["mu"]:
-        raise RuntimeError(f"the main job found {warm['mu']} on a warm cache but {cold['mu']} on an empty one")
-    out = {"name": "main-job", "command": "python -m calibrate fit", **cold, "warm": warm}
-    say(f"  main job: {cold['wall_s']:.1f} s end to end (fit {cold['fit_wall_s']:.1f} s; first iteration, with "
-        f"compilation, {cold['first_iteration_s']:.1f} s; validation {cold['validation_s']:.1f} s); "
-        f"{warm['wall_s']:.1f} s on a warm compilation cache")
-    return out
-
-
-def machine():
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
-            "numpy": np.__version__, "devices": [str(d) for d in jax.devices()],
-            "device_kind": jax.devices()[0].device_kind}
-
-
 def run_bench(quick=False, progress=True):
     """Run every case; returns the JSON-ready dict (``cases`` holds one object per rule case)."""
     cfg = QUICK if quick else FULL
@@ -368,21 +310,17 @@ def run_bench(quick=False, progress=True):
     say("compute only what is needed:")
     rep["needs"] = needs_cases(cfg, say)
     rep["memory"] = memory_case(cfg, say)
-    if cfg["main_job"]:
+    if cfg["sharding"]:
         say("sharding over CPU devices (simulate, fresh process):")
         rep["sharding"] = sharding_case(say)
-        say("main job:")
-        rep["main_job"] = main_job_case(say)
     rep["wall_s"] = time.perf_counter() - t0
     return rep
 
 
 def markdown(rep) -> str:
     """The bench as Markdown: the machine, the rule table and the other measurements."""
-    m = rep["machine"]
-    lines = [f"Machine: {m['processor']}, {m['cpus']} CPUs, {m['platform']}; devices {', '.join(m['devices'])}; "
-             f"JAX {m['jax']}, NumPy {m['numpy']}, Python {m['python']}." + (" Quick run." if rep["quick"] else ""),
-             "", "| rule | backend | lattice | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
+    lines = [machine_text(rep["machine"]) + (" Quick run." if rep["quick"] else ""), "",
+             "| rule | backend | lattice | seeds | steps | jaxca cells/s | NumPy batched cells/s | ratio |",
              "|---|---|---|---|---|---|---|---|"]
     for c in rep["cases"]:
         lattice = " x ".join(str(v) for v in c.get("shape", []))
@@ -426,14 +364,5 @@ def markdown(rep) -> str:
                  for k in ("friction", "moore")]
         lines += ["", f"`simulate` on 1 and {d} CPU devices (forced host devices, one process): "
                       + "; ".join(parts) + "."]
-    if rep.get("main_job"):
-        j = rep["main_job"]
-        lines += ["", f"Main job (`{j['command']}`): {j['wall_s']:.1f} s end to end: start-up and imports "
-                      f"{j['startup_and_import_s']:.1f} s, first iteration (compilation included) "
-                      f"{j['first_iteration_s']:.1f} s, all {j['iterations']} iterations {j['iterations_s']:.1f} s, "
-                      f"validation {j['validation_s']:.1f} s (compiling every runner: an empty compilation cache)."
-                      + (f" Again with the compilation cache the first run filled: {j['warm']['wall_s']:.1f} s (first "
-                         f"iteration {j['warm']['first_iteration_s']:.1f} s, validation "
-                         f"{j['warm']['validation_s']:.1f} s), the same mu." if j.get("warm") else "")]
     lines.append(f"\nBench wall time {rep['wall_s']:.0f} s.")
     return "\n".join(lines) + "\n"
