@@ -9,7 +9,13 @@ One value carries every coefficient the friction rule reads, from the edge
   none; the floor's 0.43 stands in), read only where the scene has solid cells;
 * ``sigma`` -- the width of the quenched friction disorder: each site's
   base-contact mu is scaled by ``exp(sigma xi - sigma^2 / 2)``, ``xi``
-  standard normal (docs/friction-model.md section 11); 0 is the paper's rule.
+  standard normal (docs/friction-model.md section 11); 0 is the paper's rule;
+* ``mu_grain_dynamic``, ``mu_floor_dynamic``, ``mu_wall_dynamic`` -- the
+  coefficients of dynamic friction, which hold a grain that is in motion
+  (it arrived in its cell in the previous step; docs/friction-model.md
+  section 13), each at most its static coefficient.  ``None`` (the
+  default) is the static coefficient itself: a rule with dynamic friction
+  then gives the static rule's trajectories bit for bit.
 
 All are dimensionless.  Each field is a scalar or an array; the engine
 broadcasts every field to one value per ensemble member ``(n,)``, so a
@@ -35,12 +41,15 @@ import numpy as np
 
 from jaxca.paper import MEASURED_MU
 
-__all__ = ["COEFFICIENTS", "FIELDS", "Friction", "MAX_SIGMA", "check_field", "check_mu_wall_read", "flat", "unflat"]
+__all__ = ["COEFFICIENTS", "DYNAMIC", "FIELDS", "Friction", "MAX_SIGMA", "check_field", "check_mu_wall_read", "flat", "unflat"]
 
 COEFFICIENTS = ("mu_grain", "mu_floor", "mu_wall")
-"""The friction coefficients proper (the contacts of Eq. 1)."""
+"""The static friction coefficients (the contacts of Eq. 1)."""
 
-FIELDS = COEFFICIENTS + ("sigma",)
+DYNAMIC = tuple(f"{n}_dynamic" for n in COEFFICIENTS)
+"""The dynamic friction coefficients, one per contact, in the order of :data:`COEFFICIENTS`."""
+
+FIELDS = COEFFICIENTS + ("sigma",) + DYNAMIC
 """Every field of :class:`Friction`, in order."""
 
 MAX_SIGMA = 3.0
@@ -83,12 +92,17 @@ class Friction:
       mu_floor: grain on the floor (a solid below), scalar or ``(n,)``.
       mu_wall: grain against a solid side cell, scalar or ``(n,)``.
       sigma: quenched friction disorder width, scalar or ``(n,)``; 0 is the paper's rule.
+      mu_grain_dynamic, mu_floor_dynamic, mu_wall_dynamic: the dynamic
+        coefficients, scalars or ``(n,)``, or ``None``: equal to the static one.
     """
 
     mu_grain: Any = MEASURED_MU["mu_grain"]
     mu_floor: Any = MEASURED_MU["mu_floor"]
     mu_wall: Any = MEASURED_MU["mu_wall"]
     sigma: Any = 0.0
+    mu_grain_dynamic: Any = None
+    mu_floor_dynamic: Any = None
+    mu_wall_dynamic: Any = None
 
     def __post_init__(self):
         # A list of values is one field (a batch), not a pytree of its own.
@@ -98,10 +112,33 @@ class Friction:
                 object.__setattr__(self, name, np.asarray(v, np.float64))
 
     def check(self) -> "Friction":
-        """``self``, once every field is checked (``ValueError`` naming the first bad field)."""
+        """``self``, once every field is checked (``ValueError`` naming the first bad field).
+
+        Every coefficient finite and >= 0, sigma in ``[0, MAX_SIGMA]``, and
+        every dynamic coefficient at most its static one (value by value).
+        """
         for name in FIELDS:
-            check_field(name, getattr(self, name))
+            if getattr(self, name) is not None:
+                check_field(name, getattr(self, name))
+        for static, dynamic in zip(COEFFICIENTS, DYNAMIC):
+            d = getattr(self, dynamic)
+            if d is not None:
+                s, d = np.broadcast_arrays(np.asarray(getattr(self, static), float), np.asarray(d, float))
+                if np.any(d > s):
+                    i = np.flatnonzero((d > s).ravel())[0]
+                    raise ValueError(f"{dynamic} must be at most {static} (dynamic friction never holds more than"
+                                     f" static), got {d.ravel()[i]:g} > {s.ravel()[i]:g}")
         return self
+
+    @property
+    def dynamic(self) -> bool:
+        """Whether any dynamic coefficient is given (``None`` fields are the static ones)."""
+        return any(getattr(self, n) is not None for n in DYNAMIC)
+
+    def resolved(self) -> "Friction":
+        """A copy with every ``None`` dynamic coefficient set to its static one (what a dynamic rule reads)."""
+        return dataclasses.replace(self, **{d: getattr(self, s) if getattr(self, d) is None else getattr(self, d)
+                                            for s, d in zip(COEFFICIENTS, DYNAMIC)})
 
     def replace(self, **changes) -> "Friction":
         """A copy with some fields changed (``ValueError`` for an unknown name)."""
@@ -111,10 +148,12 @@ class Friction:
         return dataclasses.replace(self, **changes)
 
     def as_dict(self) -> dict:
-        """``{field: value}`` in :data:`FIELDS` order (floats for scalars, lists for arrays): for JSON and text."""
+        """``{field: value}`` in :data:`FIELDS` order (floats for scalars, lists for arrays), the dynamic
+        coefficients resolved (:meth:`resolved`): for JSON and text."""
         out = {}
+        full = self.resolved()
         for n in FIELDS:
-            v = np.asarray(getattr(self, n), np.float64)
+            v = np.asarray(getattr(full, n), np.float64)
             out[n] = float(v) if v.ndim == 0 else v.tolist()
         return out
 
@@ -131,7 +170,10 @@ class Friction:
         items = list(items)
         if not items or not all(isinstance(f, Friction) for f in items):
             raise ValueError("Friction.stack needs a non-empty list of Friction values")
-        return cls(**{n: np.asarray([np.asarray(getattr(f, n), np.float64) for f in items]) for n in FIELDS})
+        if any(f.dynamic for f in items):
+            items = [f.resolved() for f in items]
+        return cls(**{n: None if getattr(items[0], n) is None else
+                      np.asarray([np.asarray(getattr(f, n), np.float64) for f in items]) for n in FIELDS})
 
     def size(self) -> int | None:
         """The batch size of the fields with a leading axis (``None`` if every field is a scalar).
@@ -140,6 +182,8 @@ class Friction:
         """
         sizes = set()
         for n in FIELDS:
+            if getattr(self, n) is None:
+                continue
             shape = np.shape(getattr(self, n))
             if len(shape) > 1:
                 raise ValueError(f"friction field {n} must be a scalar or one value per member, got shape {shape}")
@@ -170,11 +214,12 @@ def flat(params: Mapping) -> dict:
     """
     out = {}
     for k, v in params.items():
-        out.update({n: getattr(v, n) for n in FIELDS} if isinstance(v, Friction) else {k: v})
+        out.update({n: getattr(v, n) for n in FIELDS if getattr(v, n) is not None} if isinstance(v, Friction)
+                   else {k: v})
     return out
 
 
 def unflat(like: Mapping, values: Mapping) -> dict:
     """The inverse of :func:`flat`: ``values`` by name, in the structure of the parameter dict ``like``."""
-    return {k: Friction(**{n: values[n] for n in FIELDS}) if isinstance(v, Friction) else values[k]
+    return {k: Friction(**{n: values.get(n) for n in FIELDS}) if isinstance(v, Friction) else values[k]
             for k, v in like.items()}

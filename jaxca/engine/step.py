@@ -35,7 +35,7 @@ it to rest is :mod:`jaxca.engine.settle`.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -46,10 +46,17 @@ from jaxca.scenes import Scene
 
 
 class State(NamedTuple):
-    """CA state: ``occ`` bool ``(nz, nx[, ny])`` grains, ``t`` int32 step count."""
+    """CA state: ``occ`` bool ``(nz, nx[, ny])`` grains, ``t`` int32 step count, and ``moving``.
+
+    ``moving`` is bool like ``occ``: the cells a grain arrived in during the
+    previous step (by any move, its own or as part of a train or a carried
+    stack), for rules with ``tracks_motion`` (dynamic friction); ``None``
+    for every other rule, which then carries and compiles nothing of it.
+    """
 
     occ: jnp.ndarray
     t: jnp.ndarray
+    moving: Optional[jnp.ndarray] = None
 
 
 PRIO_BITS = 15
@@ -141,18 +148,18 @@ def accept(choice, moves, ranks, prio):
 
 
 def commit(occ, movers, moves):
-    """Step 3: every grain in ``movers[m]`` moves by ``moves[m]``.
+    """Step 3: every grain in ``movers[m]`` moves by ``moves[m]``: ``(new occ, arriving)``.
 
     ``movers`` are source masks (accepted proposers plus, for the friction
     rule, the grains of a train that follow its accepted head).  Sources are
     emptied first, then targets filled, so a train may move into cells that
-    its own members vacate.
+    its own members vacate.  ``arriving`` marks the cells a grain moved into.
     """
     leaving = functools.reduce(jnp.logical_or, movers)
     arriving = functools.reduce(
         jnp.logical_or, [neighbour(mv, tuple(-o for o in d), False) for mv, d in zip(movers, moves)]
     )
-    return (occ & ~leaving) | arriving
+    return (occ & ~leaving) | arriving, arriving
 
 
 def _blocked_at(blocked, offset):
@@ -199,21 +206,24 @@ def make_step(scene: Scene, rule: Rule, with_aux: bool = False):
     glued = None if scene.glued is None else jnp.asarray(scene.glued)
 
     def step(state: State, key, params):
-        occ, t = state
+        occ, t, moving = state
+        if rule.tracks_motion and moving is None:
+            moving = jnp.zeros_like(occ)  # a state made without the plane: every grain at rest
         bits = step_bits(key, t, occ.shape, planes)
         solid = solid_at(t, params)
         blocked = occ if solid is None else occ | solid
         extra = None if extra_spec is None else bit_field(bits, extra_spec)
         site = site_bits(key, occ.shape) if rule.site_bits else None
         ctx = Context(occ, solid, functools.partial(_blocked_at, blocked), bit_field(bits, coin_spec), params,
-                      glued, extra, site, t)
+                      glued, extra, site, t, moving if rule.tracks_motion else None)
         # The proposals and the accepted moves are stored once each (materialise), not recomputed by every
         # fusion that reads them: docs/performance.md.
         choice, aux = materialise(rule.propose(ctx), t)
         prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
         acc = materialise(accept(choice, rule.moves, rule.ranks, prio), t)
         movers = rule.followers(ctx, aux, acc)
-        new = State(commit(occ, movers, rule.moves), t + 1)
+        new_occ, arriving = commit(occ, movers, rule.moves)
+        new = State(new_occ, t + 1, arriving if rule.tracks_motion else None)
         return (new, aux) if with_aux else new
 
     return step

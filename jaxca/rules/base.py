@@ -33,6 +33,10 @@ class Context(NamedTuple):
       site: uint32 ``shape`` *quenched* random bits of rules with
         ``site_bits > 0`` (the disordered friction rule): drawn from the
         member's key alone, the same at every step, else ``None``.
+      t: int32 step count (``None`` for a rule called outside the engine).
+      moving: bool ``shape``, the grains that arrived in their cell in the
+        previous step (:attr:`jaxca.engine.State.moving`), for rules with
+        ``tracks_motion``; else ``None``.
     """
 
     occ: jnp.ndarray
@@ -44,6 +48,7 @@ class Context(NamedTuple):
     extra: Optional[jnp.ndarray] = None
     site: Optional[jnp.ndarray] = None
     t: Optional[jnp.ndarray] = None
+    moving: Optional[jnp.ndarray] = None
 
 
 def materialise(x, t):
@@ -101,6 +106,17 @@ class Rule(abc.ABC):
         (:func:`jaxca.engine.step.site_bits`), so they are the same at every
         step: a property of the lattice site, not of the step.  A rule that
         needs them overrides this (the friction rule with ``disordered=True``).
+        """
+        return False
+
+    @property
+    def tracks_motion(self) -> bool:
+        """Whether the rule reads which grains are in motion (``Context.moving``); default ``False``.
+
+        The engine then carries one bool plane per lattice in the state
+        (:attr:`jaxca.engine.State.moving`: the cells a grain arrived in
+        during the last step); for every other rule it carries none.  The
+        friction rule with dynamic friction overrides this.
         """
         return False
 
