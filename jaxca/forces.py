@@ -103,7 +103,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxca.lattice import grouped, neighbour, scan_x
+from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x
 
 PUSH_K = 1.0
 """Geometry constant k = tan(alpha) of the half-grain contact: 45 degrees, the
@@ -172,13 +172,13 @@ def lindley(a, member, less=None):
 
 
 def along(fn, axis, reverse, *arrays):
-    """Apply a last-axis recursion ``fn(*arrays)`` along ``axis`` of each array, walking backwards if ``reverse``."""
-    def view(a):
-        a = jnp.moveaxis(a, axis, -1)
-        return a[..., ::-1] if reverse else a
+    """Apply a last-axis recursion ``fn(*arrays)`` along ``axis`` of each array, walking backwards if ``reverse``.
 
-    out = fn(*(view(a) for a in arrays))
-    return jnp.moveaxis(out[..., ::-1] if reverse else out, -1, axis)
+    ``fn`` runs on the line views (:func:`jaxca.lattice.line_view`) and its
+    result is returned in the arrays' own frame.
+    """
+    out = fn(*(line_view(a, axis, reverse) for a in arrays))
+    return line_unview(out, axis, reverse)
 
 
 def _shift_x(a, d, fill):
@@ -242,9 +242,9 @@ def step_slopes(blocked, grain_below, blocked_below):
     each cell and the blocked cells below each cell.
     """
     axes = range(1, blocked.ndim)
-    lines = [[jnp.moveaxis(a, axis, -1) for axis in axes] for a in (blocked, grain_below, blocked_below)]
+    lines = [[line_view(a, axis) for axis in axes] for a in (blocked, grain_below, blocked_below)]
     slopes = grouped(_step_slope, *lines)
-    return jnp.stack([jnp.moveaxis(sl, -1, axis) for sl, axis in zip(slopes, axes)])
+    return jnp.stack([line_unview(sl, axis) for sl, axis in zip(slopes, axes)])
 
 
 # ---------------------------------------------------------------- the pass

@@ -89,6 +89,37 @@ def row_index(shape: Sequence[int]) -> np.ndarray:
     )
 
 
+def line_view(a, axis: int, flip: bool = False, flat: bool = False):
+    """The lines of ``a`` along ``axis`` as its last axis, reversed if ``flip``: the walk direction becomes +last.
+
+    Shapes: ``a`` ``(s_0, ..., s_k)`` with ``axis`` in ``0..k`` ->
+    ``(s_0, ..., s_k without s_axis, s_axis)``, or with ``flat`` ``(lines,
+    s_axis)`` (the other axes flattened in C order; on a 2D lattice ``(nz,
+    nx)`` and axis 1 that is the array itself).  With ``flip`` index ``i``
+    of a line is the cell ``s_axis - 1 - i`` of the lattice, so a last-axis
+    walk (:func:`scan_x`) on the view runs towards ``-axis``.  Pure data
+    movement (``moveaxis``, ``reshape``, then a reversal): no value
+    changes; :func:`line_unview` undoes it.
+    """
+    a = jnp.moveaxis(a, axis, -1)
+    if flat:
+        a = a.reshape(-1, a.shape[-1])
+    return a[..., ::-1] if flip else a
+
+
+def line_unview(a, axis: int, flip: bool = False, shape: Sequence[int] | None = None):
+    """Inverse of :func:`line_view`: the last axis of ``a`` back to ``axis``, reversed first if ``flip``.
+
+    ``shape``: the lattice array's own shape ``(s_0, ..., s_k)``, needed to
+    undo ``flat`` (then ``a`` is ``(lines, s_axis)``); ``None`` for a view
+    taken without ``flat``.  Returns the array of the lattice's shape.
+    """
+    a = a[..., ::-1] if flip else a
+    if shape is not None:
+        a = a.reshape([s for i, s in enumerate(shape) if i != axis] + [shape[axis]])
+    return jnp.moveaxis(a, -1, axis)
+
+
 def scan_x(fn, init, xs, reverse=False):
     """``lax.scan`` of ``fn`` along the last axis of every array in ``xs`` (a sequential walk over x).
 

@@ -188,16 +188,6 @@ def _pyramid(shape=(3, 9, 11), c=(4, 5)):
     return occ
 
 
-def test_line_views_invert_on_a_non_square_lattice():
-    from jaxca.rules.friction import _lines, _unlines
-
-    a = jnp.asarray(np.arange(3 * 5 * 7).reshape(3, 5, 7))
-    for axis in (1, 2):
-        lines = _lines(a, axis)
-        assert lines.shape == (a.size // a.shape[axis], a.shape[axis])
-        assert np.array_equal(np.asarray(_unlines(lines, a.shape, axis)), np.asarray(a))
-
-
 @pytest.mark.slow  # 27 s (the default tier's budget)
 def test_a_grain_pushed_equally_along_x_and_y_slides_along_the_axis_its_coin_picks():
     """The corner grain of the pyramid's middle layer: equal force along +x and +y (an exact tie)."""

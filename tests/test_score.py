@@ -85,7 +85,7 @@ def test_hot_stochastic_3d_rule_keeps_mass_and_spreads_more():
 def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     """x decisions read the low 16 bits of the extra plane, y the high 16, each at its own cell in every line view."""
     from jaxca.rules.base import Context
-    from jaxca.rules.friction import _lines
+    from jaxca.lattice import line_view
 
     seen = []
 
@@ -100,10 +100,11 @@ def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     cases = [(axis, flipped) for axis in (1, 2) for flipped in (False, True)]
     with patch("jaxca.rules.friction._random_bodies", fake):
         for axis, flipped in cases:
-            STOCHASTIC_FRICTION3D._bodies(ctx, None, _lines(jnp.zeros(shape, bool), axis), None, None, axis, flipped)
+            STOCHASTIC_FRICTION3D._bodies(ctx, None, line_view(jnp.zeros(shape, bool), axis, flat=True), None, None, axis,
+                                          flipped)
     for (axis, flipped), u in zip(cases, seen):
         half = low if axis == 1 else low + 100
-        want = np.asarray(_lines(jnp.asarray((half + 0.5) / 65536, jnp.float32), axis))
+        want = np.asarray(line_view(jnp.asarray((half + 0.5) / 65536, jnp.float32), axis, flat=True))
         np.testing.assert_array_equal(u, want[..., ::-1] if flipped else want)
 
 

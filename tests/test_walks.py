@@ -1,10 +1,10 @@
-"""The line walks that replaced running min / max / sum ops: each against a plain loop over random lines."""
+"""The line walks and line views: each against a plain loop over random lines (or its inverse)."""
 import numpy as np
 
 import jax.numpy as jnp
 
 from jaxca.forces import _shift_x, _step_slope, _terraces
-from jaxca.lattice import grouped
+from jaxca.lattice import grouped, line_unview, line_view
 from jaxca.rules.friction import _at_run_end, _run_has
 
 RNG = np.random.default_rng(7)
@@ -81,3 +81,24 @@ def test_grouped_stacks_equal_shapes_and_keeps_the_order():
     assert sorted(calls) == [(1, 3, 2), (2, 2, 3)]  # one call per shape
     for o, x, y in zip(out, a, b):
         np.testing.assert_array_equal(o, x + 10 * y)
+
+
+def test_line_views_invert_on_a_non_square_lattice():
+    a = jnp.asarray(np.arange(3 * 5 * 7).reshape(3, 5, 7))
+    for axis in (1, 2):
+        lines = line_view(a, axis, flat=True)
+        assert lines.shape == (a.size // a.shape[axis], a.shape[axis])
+        assert np.array_equal(np.asarray(line_unview(lines, axis, shape=a.shape)), np.asarray(a))
+
+
+def test_line_views_move_the_axis_last_and_flip_it():
+    a = np.arange(3 * 5 * 7).reshape(3, 5, 7)
+    for axis in (0, 1, 2):
+        for flip in (False, True):
+            want = np.moveaxis(a, axis, -1)[..., ::-1] if flip else np.moveaxis(a, axis, -1)
+            view = line_view(jnp.asarray(a), axis, flip)
+            flat = line_view(jnp.asarray(a), axis, flip, flat=True)
+            np.testing.assert_array_equal(view, want)
+            np.testing.assert_array_equal(flat, want.reshape(-1, a.shape[axis]))
+            np.testing.assert_array_equal(line_unview(view, axis, flip), a)
+            np.testing.assert_array_equal(line_unview(flat, axis, flip, a.shape), a)

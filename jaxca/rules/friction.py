@@ -77,7 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.forces import PUSH_K, _shift_x, directions, force_pass, offset
-from jaxca.lattice import grouped, neighbour, scan_x
+from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.base import Rule, materialise
 from jaxca.rules.moore import MOORE
@@ -247,22 +247,7 @@ def _random_bodies(excess, pushed, vacant_next, load, uniform, tau, invert=None,
     return end, member, jnp.sum(jnp.where(is_head, lp, 0.0))
 
 
-def _lines(a, axis):
-    """``(nz, *horizontal)`` -> ``(lines, n_axis)``: every line along ``axis`` (1 = x, 2 = y) as a row.
-
-    On a 2D lattice and axis 1 this is the array itself.
-    """
-    a = jnp.moveaxis(a, axis, -1)
-    return a.reshape(-1, a.shape[-1])
-
-
-def _unlines(a, shape, axis):
-    """Inverse of :func:`_lines`."""
-    moved = [s for i, s in enumerate(shape) if i != axis] + [shape[axis]]
-    return jnp.moveaxis(a.reshape(moved), -1, axis)
-
-
-flip = lambda a: a[..., ::-1]
+flip = lambda a: a[..., ::-1]  # a line view's -a view: the lines reversed
 
 
 @dataclass(frozen=True)
@@ -385,7 +370,7 @@ class FrictionRule(Rule):
             return end, member, jnp.zeros((), load.dtype)
         half = (ctx.extra >> (U_BITS * (axis - 1))) & ((1 << U_BITS) - 1)
         u = (half.astype(jnp.float32) + 0.5) / float(1 << U_BITS)
-        view = lambda a: flip(_lines(a, axis)) if flipped else _lines(a, axis)
+        view = lambda a: line_view(a, axis, flipped, flat=True)
         slot = 2 * (axis - 1) + int(flipped)
         extra = {k: view(ctx.params[n][slot]) if n in ctx.params else None
                  for k, n in (("invert", "flip"), ("z_shift", "z_shift"))}
@@ -394,7 +379,7 @@ class FrictionRule(Rule):
     def _trains(self, ctx, f, axis):
         """Trains along one axis, in the line view: ``((in_p, end_p, in_m, end_m), logp)`` (-a ones flipped)."""
         a = axis - 1
-        L = lambda x: _lines(x, axis)
+        L = lambda x: line_view(x, axis, flat=True)
         push, resist, load, rest = L(f.pushes[a]), L(f.resist), L(f.load), L(f.at_rest)
         c_p, c_m = L(f.carry[2 * a]), L(f.carry[2 * a + 1])
         vac_p = L(~ctx.blocked_at(offset(self.ndim, axis, 1)))
@@ -414,13 +399,14 @@ class FrictionRule(Rule):
     def _one_direction(self, ctx, f, trains):
         """Step 4: a grain in an x-train and a y-train keeps the train along its force's axis."""
         shape = ctx.occ.shape
-        member = [_unlines(t[0], shape, ax) | _unlines(flip(t[2]), shape, ax) for t, ax in zip(trains, self.axes)]
+        member = [line_unview(t[0], ax, shape=shape) | line_unview(t[2], ax, True, shape)
+                  for t, ax in zip(trains, self.axes)]
         score = [jnp.abs(f.pushes[a]) + f.carry[2 * a] + f.carry[2 * a + 1] for a in (0, 1)]
         prefer_x = (score[0] > score[1]) | ((score[0] == score[1]) & ((ctx.coin & 1) == 1))
         both = member[0] & member[1]
         out = []
         for axis, lose, (in_p, end_p, in_m, end_m) in zip(self.axes, (both & ~prefer_x, both & prefer_x), trains):
-            lost = _lines(lose, axis)
+            lost = line_view(lose, axis, flat=True)
             in_p = in_p & _no_squeezed(in_p, end_p, lost)
             in_m = in_m & _no_squeezed(in_m, end_m, flip(lost))
             out.append((in_p, end_p, in_m, end_m))
@@ -436,8 +422,8 @@ class FrictionRule(Rule):
             trains = self._one_direction(ctx, f, trains)
         for a, (axis, (in_p, end_p, in_m, end_m)) in enumerate(zip(self.axes, trains)):
             idx = jnp.arange(in_p.shape[-1])
-            head_p = _unlines(in_p & (end_p == idx), shape, axis)
-            head_m = _unlines(flip(in_m & (end_m == idx)), shape, axis)
+            head_p = line_unview(in_p & (end_p == idx), axis, shape=shape)
+            head_m = line_unview(in_m & (end_m == idx), axis, True, shape)
             slide = self.first_slide + 2 * a
             choice = jnp.where(choice > 0, choice, jnp.where(head_p, slide, jnp.where(head_m, slide + 1, 0)))
         # aux: (in_p, end_p, in_m, end_m) per axis in the line views, the contact mu, log pi.
@@ -450,10 +436,10 @@ class FrictionRule(Rule):
         goes = []
         for a, axis in enumerate(self.axes):
             in_p, end_p, in_m, end_m = aux[4 * a: 4 * a + 4]
-            acc_p = _lines(accepted[self.first_slide - 1 + 2 * a], axis)
-            acc_m = flip(_lines(accepted[self.first_slide + 2 * a], axis))
-            goes.append(_unlines(in_p & jnp.take_along_axis(acc_p, end_p, axis=-1), shape, axis))
-            goes.append(_unlines(flip(in_m & jnp.take_along_axis(acc_m, end_m, axis=-1)), shape, axis))
+            acc_p = line_view(accepted[self.first_slide - 1 + 2 * a], axis, flat=True)
+            acc_m = line_view(accepted[self.first_slide + 2 * a], axis, True, flat=True)
+            goes.append(line_unview(in_p & jnp.take_along_axis(acc_p, end_p, axis=-1), axis, shape=shape))
+            goes.append(line_unview(in_m & jnp.take_along_axis(acc_m, end_m, axis=-1), axis, True, shape))
         out = list(accepted)
         goes = materialise(goes, ctx.t)
         out[self.first_slide - 1:] = _carry_stacks(ctx, accepted, self.moves, goes, contact_mu)
@@ -517,13 +503,8 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
     dirs = directions(occ.ndim - 1)
 
     # Layer views: direction j moves along layer axis dirs[j][0], flipped for -.
-    def view(a, j):
-        a = jnp.moveaxis(a, dirs[j][0], -1)
-        return a[..., ::-1] if dirs[j][1] < 0 else a
-
-    def unview(a, j):
-        a = a[..., ::-1] if dirs[j][1] < 0 else a
-        return jnp.moveaxis(a, -1, dirs[j][0])
+    view = lambda a, j: line_view(a, dirs[j][0], dirs[j][1] < 0)
+    unview = lambda a, j: line_unview(a, dirs[j][0], dirs[j][1] < 0)
 
     def layer(carry, x):
         belows, mus = carry

@@ -76,7 +76,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.forces import PUSH_K, _shift_x, below, contact_mu, directions, force_layers, offset, step_slopes
-from jaxca.lattice import neighbour, scan_x
+from jaxca.lattice import line_unview, line_view, neighbour, scan_x
 from jaxca.twin.gravity import moore3d_flux, moore3d_inflow, moore_flux, uniform_share
 from jaxca.rules.friction import CARRY_TOL
 
@@ -436,18 +436,6 @@ DIRECTIONS_3D = directions(2)
 """The slide directions of the cubic lattice, ``(layer axis, sign)``: +x, -x, +y, -y (moves 10-13 of FRICTION3D)."""
 
 
-def _view(a, lattice_axis, sign):
-    """A direction's line view: ``lattice_axis`` moved last, reversed for ``sign < 0``, so the direction is +last."""
-    a = jnp.moveaxis(a, lattice_axis, -1)
-    return a[..., ::-1] if sign < 0 else a
-
-
-def _unview(a, lattice_axis, sign):
-    """Inverse of :func:`_view`."""
-    a = a[..., ::-1] if sign < 0 else a
-    return jnp.moveaxis(a, -1, lattice_axis)
-
-
 def _soft_forces3d(p, sol, mu_grain, mu_floor, mu_wall, k):
     """:func:`soft_forces` on the cubic lattice: :func:`jaxca.forces.force_layers` on probability masks.
 
@@ -594,15 +582,15 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     groups = [[0, 1, 2, 3]] if p.shape[1] == p.shape[2] else [[0, 1], [2, 3]]
 
     def V(a4, layer=False):
-        """Lattice frame (4, ...) -> the line views, one stacked array per group."""
-        d = [(ax - 1 if layer else ax, s) for ax, s in dirs]
-        return [jnp.stack([_view(a4[j], *d[j]) for j in g]) for g in groups]
+        """Lattice frame (4, ...) -> the line views (:func:`jaxca.lattice.line_view`), one stacked array per group."""
+        d = [(ax - 1 if layer else ax, s < 0) for ax, s in dirs]
+        return [jnp.stack([line_view(a4[j], *d[j]) for j in g]) for g in groups]
 
     def U(views, layer=False):
         """Inverse of ``V``."""
-        d = [(ax - 1 if layer else ax, s) for ax, s in dirs]
+        d = [(ax - 1 if layer else ax, s < 0) for ax, s in dirs]
         flat = {j: v[i] for g, v in zip(groups, views) for i, j in enumerate(g)}
-        return jnp.stack([_unview(flat[j], *d[j]) for j in range(4)])
+        return jnp.stack([line_unview(flat[j], *d[j]) for j in range(4)])
 
     gm = lambda fn, *vs: [fn(*x) for x in zip(*vs)]  # apply per group
     every = lambda a: jnp.broadcast_to(a, (4,) + a.shape)  # one lattice array for every direction
