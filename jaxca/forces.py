@@ -375,10 +375,10 @@ def force_layers(grain, below_blocked, mu, below_open, solid=None, mu_wall=None,
 class Forces(NamedTuple):
     """Output of :func:`force_pass` (grain weights; per cell ``(nz, *horizontal)`` unless stated).
 
-    Per-axis fields carry a leading axis of length A (the number of
-    horizontal axes, :attr:`n_axes`); the properties :attr:`push`,
-    :attr:`step_thrust`, :attr:`carry_right` and :attr:`carry_left` are
-    the views the 2D and 3D callers read.
+    Per-axis fields carry a leading axis of length A, the number of
+    horizontal axes (1 on a 2D lattice, 2 on a cubic one): on a 2D lattice
+    ``pushes[0]`` is D, ``thrusts[0]`` the step thrust and ``carry[0]``,
+    ``carry[1]`` are c_+x, c_-x.
     """
 
     load: jnp.ndarray  # N: normal force at the base of every grain (0 elsewhere)
@@ -391,30 +391,6 @@ class Forces(NamedTuple):
     wall: jnp.ndarray  # scalar: vertical load held by wall friction
     contact_mu: jnp.ndarray  # mu of each cell's contact with the cell below
     thrusts: jnp.ndarray  # (A, ...): W tan(beta) of step-edge grains along each axis, signed
-
-    @property
-    def n_axes(self) -> int:
-        return self.pushes.shape[0]
-
-    @property
-    def push(self):
-        """D: ``(nz, nx)`` on a 2D lattice, ``(A, nz, nx, ny)`` (D_x, D_y) on a cubic one."""
-        return self.pushes[0] if self.n_axes == 1 else self.pushes
-
-    @property
-    def step_thrust(self):
-        """W tan(beta), shaped as :attr:`push`."""
-        return self.thrusts[0] if self.n_axes == 1 else self.thrusts
-
-    @property
-    def carry_right(self):
-        """c_+x, the carry towards +x."""
-        return self.carry[0]
-
-    @property
-    def carry_left(self):
-        """c_-x, the carry towards -x."""
-        return self.carry[1]
 
 
 def below(a, fill):

@@ -121,7 +121,7 @@ f = force_pass(jnp.asarray(pile), None, 0.9, 0.43)
 nz, nx = pile.shape
 extent = (0, nx * CELL_MM, 0, nz * CELL_MM)
 load = np.where(pile, np.asarray(f.load), np.nan)
-push = np.where(np.asarray(f.at_rest), np.asarray(f.push), np.nan)
+push = np.where(np.asarray(f.at_rest), np.asarray(f.pushes[0]), np.nan)
 fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), constrained_layout=True)
 im = axes[0].imshow(load, origin="lower", extent=extent, cmap="magma")
 fig.colorbar(im, ax=axes[0], label="N (grain weights)")
@@ -130,7 +130,7 @@ lim = np.nanmax(np.abs(push))
 im = axes[1].imshow(push, origin="lower", extent=extent, cmap="coolwarm", vmin=-lim, vmax=lim)
 fig.colorbar(im, ax=axes[1], label="H (grain weights, + is +x)")
 z, x = np.nonzero(np.asarray(f.at_rest))
-axes[1].quiver((x + 0.5) * CELL_MM, (z + 0.5) * CELL_MM, np.asarray(f.push)[z, x], 0 * z, angles="xy",
+axes[1].quiver((x + 0.5) * CELL_MM, (z + 0.5) * CELL_MM, np.asarray(f.pushes[0])[z, x], 0 * z, angles="xy",
                scale_units="xy", scale=0.25, width=0.002)
 axes[1].set_title("horizontal push H on the grains at rest (arrows point where they are pushed)")
 for ax in axes:

@@ -70,10 +70,10 @@ def test_push_flips_sign_under_mirror(moore_pile, rng):
         occ = jnp.asarray(occ)
         f = force_pass(occ, None, 0.9, 0.43)
         g = force_pass(occ[:, ::-1], None, 0.9, 0.43)
-        np.testing.assert_allclose(np.asarray(g.push), -np.asarray(f.push)[:, ::-1], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(g.pushes[0]), -np.asarray(f.pushes[0])[:, ::-1], atol=1e-5)
         np.testing.assert_allclose(np.asarray(g.load), np.asarray(f.load)[:, ::-1], atol=1e-5)
-        np.testing.assert_allclose(np.asarray(g.carry_right), np.asarray(f.carry_left)[:, ::-1], atol=1e-5)
-        np.testing.assert_allclose(np.asarray(g.step_thrust), -np.asarray(f.step_thrust)[:, ::-1], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(g.carry[0]), np.asarray(f.carry[1])[:, ::-1], atol=1e-5)  # c_+x, c_-x
+        np.testing.assert_allclose(np.asarray(g.thrusts[0]), -np.asarray(f.thrusts[0])[:, ::-1], atol=1e-6)
 
 
 def test_pushes_point_outward_on_a_pile(moore_pile):
@@ -81,7 +81,7 @@ def test_pushes_point_outward_on_a_pile(moore_pile):
     f = force_pass(jnp.asarray(occ), None, 0.9, 0.43)
     cols = np.nonzero(occ[0])[0]
     centre = (cols[0] + cols[-1]) / 2
-    d = np.asarray(f.push)[0]
+    d = np.asarray(f.pushes[0])[0]
     assert np.all(d[cols[cols > centre + 0.5]] > 0) and np.all(d[cols[cols < centre - 0.5]] < 0)
 
 
@@ -213,8 +213,8 @@ def test_every_sliding_body_is_pushed_harder_than_its_friction(moore_pile, mu_fl
     for occ in moore_pile:
         aux, f = propose(jnp.asarray(occ))
         in_r, end_r, in_l, end_l = aux[:4]
-        ex_r = np.asarray(f.push - f.resist)
-        ex_l = np.asarray(-f.push - f.resist)[:, ::-1]
+        ex_r = np.asarray(f.pushes[0] - f.resist)
+        ex_l = np.asarray(-f.pushes[0] - f.resist)[:, ::-1]
         for members, ends, ex in ((np.asarray(in_r), np.asarray(end_r), ex_r),
                                   (np.asarray(in_l), np.asarray(end_l), ex_l)):
             for z, b in {(z, int(ends[z, x])) for z, x in zip(*np.nonzero(members))}:
@@ -267,7 +267,7 @@ def test_step_thrust_is_weight_times_step_slope():
     occ[1, 2:7] = True  # row 1, x = 2..6
     occ[2, 3:5] = True  # row 2, x = 3..4
     f = force_pass(jnp.asarray(occ), None, 0.9, 0.43)
-    t = np.asarray(f.step_thrust)
+    t = np.asarray(f.thrusts[0])
     assert t[1, 6] == pytest.approx(1 / 3)  # terrace x = 7..9 below it, then a drop: m = 3
     assert t[1, 2] == pytest.approx(-1.0)  # terrace x = 1 towards -x: m = 1, the 45-degree flank
     assert t[2, 4] == pytest.approx(1 / 2) and t[2, 3] == pytest.approx(-1.0)

@@ -62,21 +62,21 @@ def test_pushes_are_symmetric_under_quarter_turn_and_mirror(moore_heap):
     f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
     rot = np.rot90(moore_heap, axes=(1, 2))  # new[x, y] = old[y, n - 1 - x]: D rotates with it
     g = force_pass3d(jnp.asarray(rot.copy()), None, 0.9, 0.43)
-    dx, dy = np.asarray(f.push)
-    gx, gy = np.asarray(g.push)
+    dx, dy = np.asarray(f.pushes)
+    gx, gy = np.asarray(g.pushes)
     np.testing.assert_allclose(gx, np.rot90(-dy, axes=(1, 2)), atol=1e-5)
     np.testing.assert_allclose(gy, np.rot90(dx, axes=(1, 2)), atol=1e-5)
     np.testing.assert_allclose(np.asarray(g.load), np.rot90(np.asarray(f.load), axes=(1, 2)), rtol=1e-5)
     m = force_pass3d(jnp.asarray(moore_heap[:, ::-1].copy()), None, 0.9, 0.43)
-    np.testing.assert_allclose(np.asarray(m.push[0]), -dx[:, ::-1], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(m.push[1]), dy[:, ::-1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.pushes[0]), -dx[:, ::-1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.pushes[1]), dy[:, ::-1], atol=1e-5)
 
 
 def test_pushes_point_outward_on_a_heap(moore_heap):
     f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
     nz, nx, ny = moore_heap.shape
     x, y = np.meshgrid(np.arange(nx) - (nx - 1) / 2, np.arange(ny) - (ny - 1) / 2, indexing="ij")
-    dx, dy = np.asarray(f.push)
+    dx, dy = np.asarray(f.pushes)
     radial = (dx * x + dy * y)[f.at_rest]
     assert radial.sum() > 0 and (radial < -1e-6).mean() < 0.1
 
