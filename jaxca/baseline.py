@@ -151,8 +151,8 @@ def _sx(a, d, fill):
     return _shift(a[..., None, :], 0, d, fill)[..., 0, :]
 
 
-def _step_slope(blocked_row, grain_below, blocked_below):
-    """tan(beta) of the step under each grain of a row, ``(B, nx)`` (see :func:`jaxca.forces._step_slope`)."""
+def step_slope(blocked_row, grain_below, blocked_below):
+    """tan(beta) of the step under each grain of a row, ``(B, nx)``: :func:`jaxca.forces.step_slopes` along one axis."""
     b, nx = blocked_row.shape
     idx = np.broadcast_to(np.arange(nx), (b, nx))
     nf_r = np.minimum.accumulate(np.where(grain_below, nx, idx)[:, ::-1], axis=1)[:, ::-1]
@@ -199,7 +199,7 @@ def force_pass(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
         lies = o & bb & ~at_rest
         n = np.where(o, f32(1) + v_in, f32(0))
         d = np.where(at_rest, h_in, f32(0))
-        thrust = np.where(at_rest, _step_slope(o | s, bgr, bb), f32(0))
+        thrust = np.where(at_rest, step_slope(o | s, bgr, bb), f32(0))
         mu = np.where(bs, mu_floor, mu_grain)
         c = np.where(at_rest, mu * n, f32(0))
         c_r = _lindley(d - c, at_rest)
@@ -517,7 +517,7 @@ def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
     rule uses it), ``carry`` ``(4, B, nz, nx, ny)``
     (c_+x, c_-x, c_+y, c_-y) and bool ``at_rest``.  One loop over layers
     from the top; the carries are the 2D :func:`_lindley` along every x-line
-    and y-line of a layer, the step thrust the 2D :func:`_step_slope`.
+    and y-line of a layer, the step thrust the 2D :func:`step_slope`.
     """
     f32 = np.float32
     b, nz, nx, ny = occ.shape
@@ -574,7 +574,7 @@ def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
         for a in (0, 1):
             ax = a + 1
             lines = [_rows(x, ax) for x in (o | s, bgr, bb)]
-            thrust = _unrows(_step_slope(*lines), o.shape, ax)
+            thrust = _unrows(step_slope(*lines), o.shape, ax)
             out["push"][a, :, z] = d[a] + np.where(at_rest, thrust, f32(0))
         for j in range(4):
             out["carry"][j, :, z] = carries[j]

@@ -103,7 +103,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x
+from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x, shift_x
 
 PUSH_K = 1.0
 """Geometry constant k = tan(alpha) of the half-grain contact: 45 degrees, the
@@ -181,24 +181,17 @@ def along(fn, axis, reverse, *arrays):
     return line_unview(out, axis, reverse)
 
 
-def _shift_x(a, d, fill):
-    """b[x] = a[x + d] along the last axis, ``fill`` outside."""
-    n = a.shape[-1]
-    pad = jnp.full(a.shape[:-1] + (abs(d),), fill, a.dtype)
-    if d > 0:
-        return jnp.concatenate([a[..., d:], pad], axis=-1)
-    return jnp.concatenate([pad, a[..., : n + d]], axis=-1)
-
-
 # ---------------------------------------------------------------- step thrust
-def _terraces(grain_below, blocked_below, reverse):
+def terraces(grain_below, blocked_below, reverse):
     """Along the last axis: the length of the run of grains below that starts at x, and whether it drops.
 
-    Walking towards -x (``reverse``, the run from x towards +x) or +x (from
-    x towards -x): ``length`` counts the grains of the row below from x on
-    (0 where the cell below x holds none), and ``drop`` says the run ends at
-    a vacant cell below, not at a solid or at the domain's edge.  One
-    sequential walk (int32 and bool, exact).
+    ``grain_below``, ``blocked_below``: bool ``(..., nx)``, the cell below
+    each cell holds a grain (or glued cell) / is blocked.  Walking towards
+    -x (``reverse``, the run from x towards +x) or +x (from x towards -x):
+    returns ``(length, drop)``, int32 and bool ``(..., nx)``: ``length``
+    counts the grains of the row below from x on (0 where the cell below x
+    holds none), and ``drop`` says the run ends at a vacant cell below, not
+    at a solid or at the domain's edge.  One sequential walk (exact).
     """
     def walk(c, x):
         n, d = c
@@ -222,12 +215,12 @@ def _step_slope(blocked_row, grain_below, blocked_below):
     domain edge is no step down (no slope).  Mirror for -x; a grain open on
     both sides gets the difference.
     """
-    n_r, drop_r = _terraces(grain_below, blocked_below, reverse=True)
-    n_l, drop_l = _terraces(grain_below, blocked_below, reverse=False)
-    m_r = _shift_x(jnp.where(drop_r, n_r, 0), 1, 0)
-    m_l = _shift_x(jnp.where(drop_l, n_l, 0), -1, 0)
-    open_r = ~_shift_x(blocked_row, 1, True)
-    open_l = ~_shift_x(blocked_row, -1, True)
+    n_r, drop_r = terraces(grain_below, blocked_below, reverse=True)
+    n_l, drop_l = terraces(grain_below, blocked_below, reverse=False)
+    m_r = shift_x(jnp.where(drop_r, n_r, 0), 1, 0)
+    m_l = shift_x(jnp.where(drop_l, n_l, 0), -1, 0)
+    open_r = ~shift_x(blocked_row, 1, True)
+    open_l = ~shift_x(blocked_row, -1, True)
     t_r = jnp.where(open_r & (m_r > 0), 1.0 / jnp.maximum(m_r, 1), 0.0)
     t_l = jnp.where(open_l & (m_l > 0), 1.0 / jnp.maximum(m_l, 1), 0.0)
     return t_r - t_l
@@ -284,7 +277,7 @@ def _layer(carry, x, *, mu_wall, w_n, w_h, k, lindley_fn, fused):
     # The 2D twin shifts rows by concatenation, as it did before it shared this pass: XLA fuses the
     # two forms differently, and this keeps the twin's float32 results bit for bit (the exact rule's
     # bool masks are the same either way).
-    nb = neighbour if n_axes > 1 else (lambda a, d, fill: _shift_x(a, d[0], fill))
+    nb = neighbour if n_axes > 1 else (lambda a, d, fill: shift_x(a, d[0], fill))
     rho = functools.reduce(both, [bb] + [nb(bb, d, True) for d in around(n_axes)])
     lam = but_not(bb, rho)  # lies on B
     m = both(grain, rho)  # a resting grain

@@ -120,6 +120,20 @@ def line_unview(a, axis: int, flip: bool = False, shape: Sequence[int] | None = 
     return jnp.moveaxis(a, -1, axis)
 
 
+def shift_x(a, d: int, fill):
+    """``b[..., x] = a[..., x + d]`` along the last axis, ``fill`` where ``x + d`` is off the line.
+
+    ``a``: any shape ``(..., n)``; ``d``: a nonzero integer offset; returns
+    the shape and dtype of ``a``.  Written as a slice and a concatenation
+    (where :func:`neighbour` pads), for the line views of the walks.
+    """
+    n = a.shape[-1]
+    pad = jnp.full(a.shape[:-1] + (abs(d),), fill, a.dtype)
+    if d > 0:
+        return jnp.concatenate([a[..., d:], pad], axis=-1)
+    return jnp.concatenate([pad, a[..., : n + d]], axis=-1)
+
+
 def scan_x(fn, init, xs, reverse=False):
     """``lax.scan`` of ``fn`` along the last axis of every array in ``xs`` (a sequential walk over x).
 

@@ -87,11 +87,11 @@ def test_the_crop_ladder():
 
 def test_rules_never_read_blocked_cells_above():
     """The crop's exactness needs it: above the top layer the domain edge reads as blocked."""
-    from jaxca.engine.step import _blocked_at
+    from jaxca.engine.step import blocked_at
 
     with pytest.raises(ValueError, match="not above"):
-        _blocked_at(np.zeros((3, 4), bool), (1, 0))
-    assert _blocked_at(np.zeros((3, 4), bool), (-1, 0))[0].all()  # the floor
+        blocked_at(np.zeros((3, 4), bool), (1, 0))
+    assert blocked_at(np.zeros((3, 4), bool), (-1, 0))[0].all()  # the floor
 
 
 def test_crop_must_be_a_bool():

@@ -6,7 +6,7 @@ import pytest
 
 from jaxca import engine, metrics, scenes
 from jaxca.engine import simulate
-from jaxca.forces import force_pass as force_pass3d
+from jaxca.forces import force_pass
 from jaxca.rules import FRICTION3D, MOORE3D
 
 FIRST_SLIDE = FRICTION3D.first_slide
@@ -31,7 +31,7 @@ def _random_pile(rng, shape=(5, 9, 9), p=0.6, solids=True):
 
 
 def test_load_balance_on_a_heap(moore_heap):
-    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    f = force_pass(jnp.asarray(moore_heap), None, 0.9, 0.43)
     # A settled heap: every grain rests or lies, so the floor carries every grain's weight.
     assert np.asarray(f.at_rest).sum() > 0.5 * moore_heap.sum()
     total = float(np.sum(f.floor) + f.absorbed + f.wall)
@@ -50,7 +50,7 @@ def test_load_balance_with_solids_and_walls(pile_among_solids):
     """A settled pile among solid cells: floor + solids + domain sides + wall friction carry every grain."""
     occ, solid = pile_among_solids
     settled = np.asarray(simulate(scenes.Scene("pile3d", occ, solid), MOORE3D, seeds=1, seed=0).occ[0])
-    f = force_pass3d(jnp.asarray(settled), jnp.asarray(solid), 0.02, 0.02, 0.6)  # weak friction: carries reach walls
+    f = force_pass(jnp.asarray(settled), jnp.asarray(solid), 0.02, 0.02, 0.6)  # weak friction: carries reach walls
     total = float(np.sum(f.floor) + f.absorbed + f.wall)
     assert total == pytest.approx(settled.sum(), rel=1e-5)
     assert float(f.absorbed) > 0 and float(f.wall) > 0  # solids carry part of it; wall friction engages
@@ -59,21 +59,21 @@ def test_load_balance_with_solids_and_walls(pile_among_solids):
 
 def test_pushes_are_symmetric_under_quarter_turn_and_mirror(moore_heap):
     """Rotating the heap by 90 degrees rotates the push 2-vector; mirroring x flips D_x."""
-    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    f = force_pass(jnp.asarray(moore_heap), None, 0.9, 0.43)
     rot = np.rot90(moore_heap, axes=(1, 2))  # new[x, y] = old[y, n - 1 - x]: D rotates with it
-    g = force_pass3d(jnp.asarray(rot.copy()), None, 0.9, 0.43)
+    g = force_pass(jnp.asarray(rot.copy()), None, 0.9, 0.43)
     dx, dy = np.asarray(f.pushes)
     gx, gy = np.asarray(g.pushes)
     np.testing.assert_allclose(gx, np.rot90(-dy, axes=(1, 2)), atol=1e-5)
     np.testing.assert_allclose(gy, np.rot90(dx, axes=(1, 2)), atol=1e-5)
     np.testing.assert_allclose(np.asarray(g.load), np.rot90(np.asarray(f.load), axes=(1, 2)), rtol=1e-5)
-    m = force_pass3d(jnp.asarray(moore_heap[:, ::-1].copy()), None, 0.9, 0.43)
+    m = force_pass(jnp.asarray(moore_heap[:, ::-1].copy()), None, 0.9, 0.43)
     np.testing.assert_allclose(np.asarray(m.pushes[0]), -dx[:, ::-1], atol=1e-5)
     np.testing.assert_allclose(np.asarray(m.pushes[1]), dy[:, ::-1], atol=1e-5)
 
 
 def test_pushes_point_outward_on_a_heap(moore_heap):
-    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    f = force_pass(jnp.asarray(moore_heap), None, 0.9, 0.43)
     nz, nx, ny = moore_heap.shape
     x, y = np.meshgrid(np.arange(nx) - (nx - 1) / 2, np.arange(ny) - (ny - 1) / 2, indexing="ij")
     dx, dy = np.asarray(f.pushes)

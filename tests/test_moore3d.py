@@ -6,7 +6,7 @@ import pytest
 from jaxca import engine, metrics, scenes
 from jaxca.engine import simulate
 from jaxca.rules import MOORE, MOORE3D
-from jaxca.rules.moore3d import _pick
+from jaxca.rules.moore3d import pick_uniform
 
 SMALL = scenes.cylinder3d(diameter=9, height=6)
 
@@ -106,7 +106,7 @@ def test_pick_is_exactly_uniform_over_all_u():
     u = jnp.arange(2**16, dtype=jnp.uint32)
     on, off = jnp.ones(2**16, bool), jnp.zeros(2**16, bool)
     for eligible in ([on, off, off, off], [off, on, off, on], [on, on, on, off], [on, on, on, on]):
-        counts = np.array([int(p.sum()) for p in _pick(eligible, u)])
+        counts = np.array([int(p.sum()) for p in pick_uniform(eligible, u)])
         k = sum(bool(e[0]) for e in eligible)
         mine = counts[[bool(e[0]) for e in eligible]]
         assert counts.sum() == 2**16 and mine.max() - mine.min() <= (0 if k in (1, 2, 4) else 1)
@@ -118,7 +118,7 @@ def test_uniform_pick_among_eligible():
     u = jnp.asarray(rng.integers(0, 2**16, n), jnp.uint32)
     on, off = jnp.ones(n, bool), jnp.zeros(n, bool)
     for eligible in ([on, off, on, on], [on, on, on, on], [off, on, off, off]):
-        picks = np.stack([np.asarray(p) for p in _pick(eligible, u)])
+        picks = np.stack([np.asarray(p) for p in pick_uniform(eligible, u)])
         assert np.all(picks.sum(axis=0) == 1)  # exactly one of the eligible
         assert not np.any(picks & ~np.stack([np.asarray(e) for e in eligible]))
         k = sum(bool(e[0]) for e in eligible)

@@ -12,7 +12,7 @@ from calibrate.targets import Target
 from jaxca import metrics, simulate
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.lattice import CELL_MM
-from jaxca.metrics import crest_cells as _crest_cells
+from jaxca.metrics import crest_cells
 from jaxca.rules import FRICTION, FRICTION3D, MOORE3D
 from jaxca.rules.friction import STOCHASTIC_FRICTION
 from jaxca.rules.friction import STOCHASTIC_FRICTION3D
@@ -129,7 +129,7 @@ def test_score_crest_in_3d_is_crest3d():
     lattices = [rng.random((5, 9, 7)) < p for p in (0.1, 0.3, 0.6)] + [np.zeros((5, 9, 7), bool)]
     lattices[-1][0, 4, 3] = True  # one grain
     for occ in lattices:
-        w, h = _crest_cells(jnp.asarray(occ))
+        w, h = crest_cells(jnp.asarray(occ))
         c = metrics.crest3d(occ)
         assert abs(float(w) * CELL_MM - c["diameter_mm"]["mean"]) < 1e-4
         assert float(h) * CELL_MM == c["height_mm"]["mean"]

@@ -3,9 +3,10 @@ import numpy as np
 
 import jax.numpy as jnp
 
-from jaxca.forces import _shift_x, _step_slope, _terraces
-from jaxca.lattice import grouped, line_unview, line_view
-from jaxca.rules.friction import _at_run_end, _run_has
+from jaxca.baseline import step_slope as oracle_step_slope
+from jaxca.forces import step_slopes, terraces
+from jaxca.lattice import grouped, line_unview, line_view, shift_x
+from jaxca.rules.friction import at_run_end, run_has
 
 RNG = np.random.default_rng(7)
 LINES = RNG.random((3, 5, 13)) < 0.6  # (batch..., line) bool, runs of every length and at both edges
@@ -17,7 +18,7 @@ def _each_line(a):
 
 
 def test_run_has_is_a_candidate_in_the_run_so_far():
-    got = np.asarray(_run_has(jnp.asarray(OTHER), jnp.asarray(LINES)))
+    got = np.asarray(run_has(jnp.asarray(OTHER), jnp.asarray(LINES)))
     for g, m, c in zip(_each_line(got), _each_line(LINES), _each_line(OTHER)):
         want, seen = [], False
         for x in range(m.size):
@@ -27,7 +28,7 @@ def test_run_has_is_a_candidate_in_the_run_so_far():
 
 
 def test_at_run_end_reads_the_first_non_member_after_each_cell():
-    got = np.asarray(_at_run_end(jnp.asarray(LINES), jnp.asarray(OTHER)))
+    got = np.asarray(at_run_end(jnp.asarray(LINES), jnp.asarray(OTHER)))
     for g, m, v in zip(_each_line(got), _each_line(LINES), _each_line(OTHER)):
         n = m.size
         want = []
@@ -38,7 +39,7 @@ def test_at_run_end_reads_the_first_non_member_after_each_cell():
 
 
 def test_shift_by_one_towards_plus_x():  # the carried stacks' "the cell before", with no cell before x = 0
-    got = np.asarray(_shift_x(jnp.asarray(LINES), -1, False))
+    got = np.asarray(shift_x(jnp.asarray(LINES), -1, False))
     np.testing.assert_array_equal(got[..., 1:], LINES[..., :-1])
     assert not got[..., 0].any()
 
@@ -46,7 +47,7 @@ def test_shift_by_one_towards_plus_x():  # the carried stacks' "the cell before"
 def test_terraces_count_the_grains_below_and_where_they_end():
     blocked = LINES | OTHER  # a grain below is blocked, as in the force pass
     for reverse in (True, False):
-        n, drop = (np.asarray(a) for a in _terraces(jnp.asarray(LINES), jnp.asarray(blocked), reverse=reverse))
+        n, drop = (np.asarray(a) for a in terraces(jnp.asarray(LINES), jnp.asarray(blocked), reverse=reverse))
         for nn, dd, g, b in zip(_each_line(n), _each_line(drop), _each_line(LINES), _each_line(blocked)):
             size = g.size
             for x in range(size):
@@ -59,12 +60,13 @@ def test_terraces_count_the_grains_below_and_where_they_end():
 
 
 def test_step_slope_matches_the_numpy_oracle():
-    from jaxca.baseline import _step_slope as oracle
-
     blocked_row, grain_below = RNG.random((2, 40, 17)) < 0.5
     blocked_below = grain_below | (RNG.random((40, 17)) < 0.3)
-    got = np.asarray(_step_slope(jnp.asarray(blocked_row), jnp.asarray(grain_below), jnp.asarray(blocked_below)))
-    np.testing.assert_array_equal(got, oracle(blocked_row, grain_below, blocked_below))
+    # The 40 rows as one 2D lattice (40, 17): its step slopes along x are the row-by-row slopes.
+    got = np.asarray(step_slopes(jnp.asarray(blocked_row), jnp.asarray(grain_below), jnp.asarray(blocked_below)))
+    assert got.shape == (1, 40, 17)
+    got = got[0]
+    np.testing.assert_array_equal(got, oracle_step_slope(blocked_row, grain_below, blocked_below))
     assert np.any(got > 0) and np.any(got < 0)
 
 

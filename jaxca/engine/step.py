@@ -155,14 +155,20 @@ def commit(occ, movers, moves):
     return (occ & ~leaving) | arriving
 
 
-def _blocked_at(blocked, offset):
+def blocked_at(blocked, offset):
     """``Context.blocked_at``: blocked cells at ``offset``, the domain's outside blocked; never above a cell.
+
+    ``blocked``: bool ``(nz, nx[, ny])``; ``offset``: one integer per axis
+    with ``offset[0] <= 0``.  Returns bool of ``blocked``'s shape:
+    ``blocked[c + offset]``, ``True`` outside the domain (the floor below
+    layer 0, the sides).
 
     A rule reads the cells level with or below a grain, never above it:
     above the top layer the domain's edge reads as blocked, so an upward
     read would tell a lattice cropped to its occupied layers
     (:func:`jaxca.engine.settle.run_to_rest`) from the full one, where the
-    cell above is empty.  Raised when a rule is traced.
+    cell above is empty.  An upward offset raises ``ValueError`` (when a
+    rule is traced).
     """
     if offset[0] > 0:
         raise ValueError(f"rules read blocked cells level with or below a grain, not above it (offset {offset})")
@@ -205,7 +211,7 @@ def make_step(scene: Scene, rule: Rule, with_aux: bool = False):
         blocked = occ if solid is None else occ | solid
         extra = None if extra_spec is None else bit_field(bits, extra_spec)
         site = site_bits(key, occ.shape) if rule.site_bits else None
-        ctx = Context(occ, solid, functools.partial(_blocked_at, blocked), bit_field(bits, coin_spec), params,
+        ctx = Context(occ, solid, functools.partial(blocked_at, blocked), bit_field(bits, coin_spec), params,
                       glued, extra, site, t)
         # The proposals and the accepted moves are stored once each (materialise), not recomputed by every
         # fusion that reads them: docs/performance.md.

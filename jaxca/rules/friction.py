@@ -76,8 +76,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, _shift_x, directions, force_pass, offset
-from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x
+from jaxca.forces import PUSH_K, directions, force_pass, offset
+from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x, shift_x
 from jaxca.paper import MEASURED_MU
 from jaxca.rules.base import Rule, materialise
 from jaxca.rules.moore import MOORE
@@ -446,11 +446,12 @@ class FrictionRule(Rule):
         return out
 
 
-def _run_has(cand, member):
+def run_has(cand, member):
     """Per cell, along the last axis: it is a ``member`` and its run of ``member`` cells, up to it, holds a ``cand``.
 
-    One forward walk over the line (bool, exact; it replaced a running sum
-    and a running max).
+    ``cand``, ``member``: bool ``(..., n)``, leading axes batch axes (the
+    line views); returns bool ``(..., n)``.  One forward walk over each
+    line (:func:`jaxca.lattice.scan_x`).
     """
     def walk(acc, x):
         m, c = x
@@ -460,14 +461,14 @@ def _run_has(cand, member):
     return scan_x(walk, jnp.zeros_like(member[..., 0]), (member, cand))
 
 
-def _at_run_end(member, value):
+def at_run_end(member, value):
     """Per cell, along the last axis: ``value`` at the first non-``member`` cell after it.
 
-    For a cell of a run of ``member`` cells that is the cell just past the
-    run; ``False`` where no such cell is left on the line (the run reaches
-    the domain's edge).  One backward walk that hands the value back along
-    the run (bool, exact; it replaced a ``lax.cummin``, which XLA's CPU
-    backend lowers to a slower blocked reduce-window, and a gather).
+    ``member``, ``value``: bool ``(..., n)``, leading axes batch axes (the
+    line views); returns bool ``(..., n)``.  For a cell of a run of
+    ``member`` cells that is the cell just past the run; ``False`` where no
+    such cell is left on the line (the run reaches the domain's edge).  One
+    backward walk that hands the value back along the run (no gather).
     """
     def walk(nxt, x):
         m, v = x
@@ -518,13 +519,13 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
         runs = [c | t for c, t in zip(c_v, t_v)]
         # A free cell just past a run that holds a candidate is claimed; one claimed from two or more
         # directions goes to none.
-        has = grouped(_run_has, c_v, runs)
-        claims = functools.reduce(jnp.add, [unview(f & _shift_x(h, -1, False), j).astype(jnp.int32)
+        has = grouped(run_has, c_v, runs)
+        claims = functools.reduce(jnp.add, [unview(f & shift_x(h, -1, False), j).astype(jnp.int32)
                                             for j, (f, h) in enumerate(zip(f_v, has))])
         clash = claims > 1
         # A run moves when the cell past it is (free or its own train head's target) and claimed only once.
-        end_ok = [(f | _shift_x(t, -1, False)) & ~view(clash, j) for j, (f, t) in enumerate(zip(f_v, t_v))]
-        ok = grouped(_at_run_end, runs, end_ok)
+        end_ok = [(f | shift_x(t, -1, False)) & ~view(clash, j) for j, (f, t) in enumerate(zip(f_v, t_v))]
+        ok = grouped(at_run_end, runs, end_ok)
         moving = [t | (c & unview(r & k, j)) for j, (c, t, r, k) in enumerate(zip(cands, trains, runs, ok))]
         # The body's contact mu rides up the stack; a train cell starts its own.
         new_mus = [jnp.where(t, cmu, m) for t, m in zip(trains, mus)]
@@ -543,10 +544,10 @@ def _no_squeezed(in_train, end, squeezed):
     A train is a maximal run of ``in_train`` along the line: it is a chain's
     end part, and the cell past its head (``end``) is vacant, so no two
     trains touch.  One forward walk ORs ``squeezed`` over each run so far
-    (:func:`_run_has`); its value at the head covers the whole train.
+    (:func:`run_has`); its value at the head covers the whole train.
     (Every caller ANDs the result with ``in_train``.)
     """
-    return ~jnp.take_along_axis(_run_has(squeezed, in_train), end, axis=-1)
+    return ~jnp.take_along_axis(run_has(squeezed, in_train), end, axis=-1)
 
 
 FRICTION = FrictionRule.build("friction", MOORE)

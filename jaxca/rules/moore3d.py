@@ -69,8 +69,14 @@ RANKS_3D = (0, 1, 1, 1, 1, 2, 2, 2, 2)
 U_BITS = 16
 
 
-def _pick(eligible, u):
-    """One of the eligible masks per cell, uniformly: the floor(u k / 2**16)-th in order."""
+def pick_uniform(eligible, u):
+    """One of the eligible masks per cell, uniformly: the floor(u k / 2**16)-th eligible one in order.
+
+    ``eligible``: a list of bool masks of one shape; ``u``: uint32 of that
+    shape, 16-bit uniforms.  Returns the list of picked masks: where ``k``
+    of them are eligible exactly one is picked, exactly uniformly for k = 1,
+    2, 4 and within 2**-16 for k = 3; none where k = 0.
+    """
     k = sum(e.astype(jnp.uint32) for e in eligible)
     r = (u * k) >> U_BITS
     out, before = [], jnp.zeros_like(k)
@@ -100,7 +106,7 @@ def moore3d_choice(occ, blocked_at, coin):
     eligible_e = [jnp.where(any_pushed, p, v) for p, v in zip(pushed, vac_e)]
     any_edge = vac_e[0] | vac_e[1] | vac_e[2] | vac_e[3]
     eligible_c = [~blocked_at(d) & ~any_edge for d in CORNERS]
-    picks = _pick([rest & e for e in eligible_e], u) + _pick([rest & c for c in eligible_c], u)
+    picks = pick_uniform([rest & e for e in eligible_e], u) + pick_uniform([rest & c for c in eligible_c], u)
     choice = jnp.where(down, 1, 0)
     for m, mask in enumerate(picks):
         choice = jnp.where(mask, m + 2, choice)

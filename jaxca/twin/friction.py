@@ -75,8 +75,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, _shift_x, below, contact_mu, directions, force_layers, offset, step_slopes
-from jaxca.lattice import line_unview, line_view, neighbour, scan_x
+from jaxca.forces import PUSH_K, below, contact_mu, directions, force_layers, offset, step_slopes
+from jaxca.lattice import line_unview, line_view, neighbour, scan_x, shift_x
 from jaxca.twin.gravity import moore3d_flux, moore3d_inflow, moore_flux, uniform_share
 from jaxca.rules.friction import CARRY_TOL
 
@@ -100,11 +100,11 @@ def _affine_scan(alpha, beta, reverse):
 
 def _prev(y, reverse):
     """y at the previous cell of the walk (x - 1, or x + 1 walking backwards), 0 before the first."""
-    return _shift_x(y, 1 if reverse else -1, 0.0)
+    return shift_x(y, 1 if reverse else -1, 0.0)
 
 
 def _next(y, reverse):
-    return _shift_x(y, -1 if reverse else 1, 0.0)
+    return shift_x(y, -1 if reverse else 1, 0.0)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -217,9 +217,9 @@ def _bodies(excess, pushed, rest_p, load, tau):
     tol = CARRY_TOL * (1.0 + load)
     fire = jax.nn.sigmoid((lind - tol) / tau)
     # V(y) = a(y) + pi(y+1) V(y+1) - (1 - pi(y+1)) tol(y)
-    pi_next = _shift_x(pi, 1, 0.0)
+    pi_next = shift_x(pi, 1, 0.0)
     v = _affine(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
-    beta = jax.nn.sigmoid((v + _shift_x(lind, -1, 0.0)) / tau)
+    beta = jax.nn.sigmoid((v + shift_x(lind, -1, 0.0)) / tau)
     return pi, beta, fire
 
 
@@ -301,10 +301,10 @@ def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
     g = jax.lax.stop_gradient((lind > 0).astype(a.dtype))
     m_c = _affine(g * c, g * pi)
     q_c = _affine(g * c * c, g * pi)
-    prev = lambda y: _shift_x(y, -1, 0.0)
+    prev = lambda y: shift_x(y, -1, 0.0)
     u = pi * prev(lind) + a  # the head's own excess plus the carried part (not clamped at 0)
     fire = exceed_prob(u - tol, pi * prev(m_c) + c, pi * prev(q_c) + c * c, sigma)
-    pi_next = _shift_x(pi, 1, 0.0)
+    pi_next = shift_x(pi, 1, 0.0)
     v = _affine(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
     m_v = _affine(c, pi_next, reverse=True)
     q_v = _affine(c * c, pi_next, reverse=True)
@@ -377,9 +377,9 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     def proposing(rho_, beta_, fire_, vac_next, p_next_fn):
         return _affine(rho_ * beta_ * fire_ * vac_next, rho_ * beta_ * p_next_fn, reverse=True)
 
-    pc_r = proposing(rho_r, beta_r, fire_r, _shift_x(vac, 1, 0.0), _shift_x(p, 1, 0.0))
-    pc_l = flip(proposing(flip(rho_l), flip(beta_l), flip(fire_l), flip(_shift_x(vac, -1, 0.0)),
-                          flip(_shift_x(p, -1, 0.0))))
+    pc_r = proposing(rho_r, beta_r, fire_r, shift_x(vac, 1, 0.0), shift_x(p, 1, 0.0))
+    pc_l = flip(proposing(flip(rho_l), flip(beta_l), flip(fire_l), flip(shift_x(vac, -1, 0.0)),
+                          flip(shift_x(p, -1, 0.0))))
     squeezed = pc_r * pc_l  # P(in a rightward and a leftward proposing body | grain)
     # Survival of a body: no squeezed grain from its tail to its head (forward scan).
     link_r = pi_r * beta_r
@@ -388,17 +388,17 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     def survival(sq, link_prev):
         return _affine((1.0 - sq) * (1.0 - link_prev), (1.0 - sq) * link_prev)
 
-    q_r = survival(squeezed, _shift_x(link_r, -1, 0.0))
-    q_l = flip(survival(flip(squeezed), flip(_shift_x(link_l, 1, 0.0))))
+    q_r = survival(squeezed, shift_x(link_r, -1, 0.0))
+    q_l = flip(survival(flip(squeezed), flip(shift_x(link_l, 1, 0.0))))
     # A head's proposal into its target, and the 1/2 share against the opposite head.
     prop_r = pi_r * beta_r * fire_r * q_r  # unconditional, proposes into x+1
     prop_l = pi_l * beta_l * fire_l * q_l  # proposes into x-1
-    acc_r = fire_r * q_r * _shift_x(free0, 1, 0.0) * (1.0 - 0.5 * _shift_x(prop_l, 2, 0.0))
-    acc_l = fire_l * q_l * _shift_x(free0, -1, 0.0) * (1.0 - 0.5 * _shift_x(prop_r, -2, 0.0))
+    acc_r = fire_r * q_r * shift_x(free0, 1, 0.0) * (1.0 - 0.5 * shift_x(prop_l, 2, 0.0))
+    acc_l = fire_l * q_l * shift_x(free0, -1, 0.0) * (1.0 - 0.5 * shift_x(prop_r, -2, 0.0))
     # Trains: T(y) = pi beta (acc(y) + T(y+1)).
     t_r = _affine(pi_r * beta_r * acc_r, pi_r * beta_r, reverse=True)
     t_l = flip(_affine(flip(pi_l * beta_l * acc_l), flip(pi_l * beta_l), reverse=True))
-    head_in = _shift_x(pi_r * beta_r * acc_r, -1, 0.0) + _shift_x(pi_l * beta_l * acc_l, 1, 0.0)
+    head_in = shift_x(pi_r * beta_r * acc_r, -1, 0.0) + shift_x(pi_l * beta_l * acc_l, 1, 0.0)
 
     # Carried stacks, bottom-up over rows.
     idle = jnp.maximum(p - grav_out - t_r - t_l, 0.0)
@@ -410,14 +410,14 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
         idle_, free_, tr, tl, gt, lr, ll = x
         cand_r = idle_ * g_r
         cand_l = idle_ * g_l
-        fr_next = _shift_x(free_, 1, 0.0)
-        fl_next = _shift_x(free_, -1, 0.0)
+        fr_next = shift_x(free_, 1, 0.0)
+        fl_next = shift_x(free_, -1, 0.0)
         # ok(x) = free(x+1) (1 - cand_l(x+2)) + (1 - pi beta(x)) T(x+1) + cand(x+1) ok(x+1); the factor
         # (1 - pi beta) keeps a cell's inflow within its capacity (it is 1 on binary states).
-        ok_r = _affine(fr_next * (1.0 - _shift_x(cand_l, 2, 0.0)) + (1.0 - lr) * _shift_x(tr, 1, 0.0),
-                       _shift_x(cand_r, 1, 0.0), reverse=True)
-        ok_l = _affine(fl_next * (1.0 - _shift_x(cand_r, -2, 0.0)) + (1.0 - ll) * _shift_x(tl, -1, 0.0),
-                       _shift_x(cand_l, -1, 0.0))
+        ok_r = _affine(fr_next * (1.0 - shift_x(cand_l, 2, 0.0)) + (1.0 - lr) * shift_x(tr, 1, 0.0),
+                       shift_x(cand_r, 1, 0.0), reverse=True)
+        ok_l = _affine(fl_next * (1.0 - shift_x(cand_r, -2, 0.0)) + (1.0 - ll) * shift_x(tl, -1, 0.0),
+                       shift_x(cand_l, -1, 0.0))
         k_r = cand_r * ok_r
         k_l = cand_l * ok_l
         return (tr * gt + k_r, tl * gt + k_l), (k_r, k_l)
@@ -427,7 +427,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     right = t_r + k_r
     left = t_l + k_l
     out = grav_out + right + left
-    inflow = grav_in + _shift_x(right, -1, 0.0) + _shift_x(left, 1, 0.0)
+    inflow = grav_in + shift_x(right, -1, 0.0) + shift_x(left, 1, 0.0)
     return p - out + inflow
 
 
@@ -594,8 +594,8 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
 
     gm = lambda fn, *vs: [fn(*x) for x in zip(*vs)]  # apply per group
     every = lambda a: jnp.broadcast_to(a, (4,) + a.shape)  # one lattice array for every direction
-    nxt = lambda a: _shift_x(a, 1, 0.0)  # the next cell in a view (towards the direction)
-    prv = lambda a: _shift_x(a, -1, 0.0)
+    nxt = lambda a: shift_x(a, 1, 0.0)  # the next cell in a view (towards the direction)
+    prv = lambda a: shift_x(a, -1, 0.0)
     opp = np.array([1, 0, 3, 2])
     sign = jnp.asarray([1.0, -1.0, 1.0, -1.0], p.dtype).reshape(4, 1, 1, 1)
 
