@@ -156,9 +156,9 @@ def test_hand_written_scan_gradients_equal_autodiff():
         beta = jnp.asarray(rng.random(shape), jnp.float32)
         m = jnp.asarray((rng.random(shape) < 0.7) * rng.random(shape), jnp.float32)
         weights = jnp.asarray(rng.normal(size=shape), jnp.float32)
-        cases = [(lambda x, y, r=r: rf._affine(x, y, r), lambda x, y, r=r: rf._affine_scan(x, y, r), a, beta)
+        cases = [(lambda x, y, r=r: rf.affine_walk(x, y, r), lambda x, y, r=r: rf.affine_walk_scan(x, y, r), a, beta)
                  for r in (False, True)]
-        cases += [(rf._lindley, rf._lindley_scan, a, m), (rf._lindley, rf._lindley_scan, jnp.zeros(shape), m)]
+        cases += [(rf.lindley_walk, rf.lindley_walk_scan, x, m) for x in (a, jnp.zeros(shape))]
         for custom, plain, x, y in cases:
             def loss(f):
                 return lambda x, y: jnp.sum(weights * jnp.sin(f(x, y)))

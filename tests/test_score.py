@@ -100,8 +100,8 @@ def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     cases = [(axis, flipped) for axis in (1, 2) for flipped in (False, True)]
     with patch("jaxca.rules.friction._random_bodies", fake):
         for axis, flipped in cases:
-            STOCHASTIC_FRICTION3D._bodies(ctx, None, line_view(jnp.zeros(shape, bool), axis, flat=True), None, None, axis,
-                                          flipped)
+            pushed = line_view(jnp.zeros(shape, bool), axis, flat=True)
+            STOCHASTIC_FRICTION3D._bodies(ctx, None, pushed, None, None, axis, flipped)
     for (axis, flipped), u in zip(cases, seen):
         half = low if axis == 1 else low + 100
         want = np.asarray(line_view(jnp.asarray((half + 0.5) / 65536, jnp.float32), axis, flat=True))

@@ -90,7 +90,8 @@ from jaxca.rules.friction import CARRY_TOL
 # jax.vjp, not jax.jvp or jax.jacfwd.)
 
 
-def _affine_scan(alpha, beta, reverse):
+def affine_walk_scan(alpha, beta, reverse=False):
+    """:func:`affine_walk`'s values by a plain ``lax.scan``, differentiated by autodiff (forward mode too)."""
     def f(y, ab):
         y = ab[0] + ab[1] * y
         return y, y
@@ -108,27 +109,37 @@ def _next(y, reverse):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _affine(alpha, beta, reverse=False):
-    """y(x) = alpha(x) + beta(x) y(x -/+ 1) along the last axis, y = 0 beyond the ends."""
-    return _affine_scan(alpha, beta, reverse)
+def affine_walk(alpha, beta, reverse=False):
+    """y(x) = alpha(x) + beta(x) y(x -/+ 1) along the last axis, y = 0 beyond the ends (towards -x if ``reverse``).
+
+    ``alpha``, ``beta``: float ``(..., n)``, leading axes batch axes (the
+    line views); returns ``y`` of that shape.  Its reverse-mode rule is
+    hand-written (one more walk, the other way); ``reverse`` is static.
+    """
+    return affine_walk_scan(alpha, beta, reverse)
 
 
 def _affine_fwd(alpha, beta, reverse):
-    y = _affine_scan(alpha, beta, reverse)
+    y = affine_walk_scan(alpha, beta, reverse)
     return y, (beta, y)
 
 
 def _affine_bwd(reverse, res, g):
     beta, y = res
     # lam(x) = g(x) + beta(next x) lam(next x): the same recursion, walked the other way.
-    lam = _affine_scan(g, _next(beta, reverse), not reverse)
+    lam = affine_walk_scan(g, _next(beta, reverse), not reverse)
     return lam, lam * _prev(y, reverse)
 
 
-_affine.defvjp(_affine_fwd, _affine_bwd)
+affine_walk.defvjp(_affine_fwd, _affine_bwd)
 
 
-def _lindley_scan(a, m, with_u=False):
+def lindley_walk_scan(a, m, with_u=False):
+    """:func:`lindley_walk`'s values by a plain ``lax.scan``, differentiated by autodiff (forward mode too).
+
+    ``with_u``: also return the argument ``u`` of each cell's max (the
+    residual the hand-written reverse rule reads).
+    """
     def f(c, am):
         u = am[1] * c + am[0]
         c = jnp.maximum(0.0, u)
@@ -138,17 +149,20 @@ def _lindley_scan(a, m, with_u=False):
 
 
 @jax.custom_vjp
-def _lindley(a, m):
-    """c(x) = max(0, m(x) c(x-1) + a(x)) along the last axis (m >= 0), c(-1) = 0.
+def lindley_walk(a, m):
+    """c(x) = max(0, m(x) c(x-1) + a(x)) along the last axis (m >= 0), c(-1) = 0: the twin's Lindley carry.
 
-    On binary ``m`` (0 resets) it is the exact Lindley recursion of
-    :func:`jaxca.forces.lindley`.
+    ``a``, ``m``: float ``(..., n)``, leading axes batch axes; returns ``c``
+    of that shape.  The carry passes through a cell with its factor ``m``
+    (the resting probability); on binary ``m`` (0 resets) it is the exact
+    Lindley recursion of :func:`jaxca.forces.lindley`.  Its reverse-mode
+    rule is hand-written (one affine walk backwards).
     """
-    return _lindley_scan(a, m)
+    return lindley_walk_scan(a, m)
 
 
 def _lindley_fwd(a, m):
-    c, u = _lindley_scan(a, m, with_u=True)
+    c, u = lindley_walk_scan(a, m, with_u=True)
     return c, (m, c, u)
 
 
@@ -158,12 +172,12 @@ def _lindley_bwd(res, g):
     # d max(0, u) / du: 1 above zero, 0 below, 1/2 at a tie (as jnp.maximum differentiates).
     d = jnp.where(u > 0, 1.0, jnp.where(u == 0, 0.5, 0.0)).astype(c.dtype)
     # Total adjoint of c(x): G(x) = g(x) + m(x+1) d(x+1) G(x+1); then du = d G.
-    big_g = _affine_scan(g, _next(m * d, False), True)
+    big_g = affine_walk_scan(g, _next(m * d, False), True)
     gu = d * big_g
     return gu, gu * c_prev
 
 
-_lindley.defvjp(_lindley_fwd, _lindley_bwd)
+lindley_walk.defvjp(_lindley_fwd, _lindley_bwd)
 
 
 # ---------------------------------------------------------------- forces
@@ -173,7 +187,7 @@ def soft_forces(p, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
     :func:`jaxca.forces.force_layers`, the exact rule's force pass, on
     probability masks: the grain mask is ``p``, the blocked mask below is
     ``b = min(p + solid, 1)``, and the carries are this module's Lindley
-    walk with pass-through factor :func:`_lindley`.
+    walk with pass-through factor :func:`lindley_walk`.
 
     Args:
       p: float ``(nz, nx)`` occupancy probabilities.
@@ -192,7 +206,7 @@ def soft_forces(p, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
     below_solid = below(jnp.asarray(sol), True)
     mu_cell = contact_mu(below_solid, mu_grain, mu_floor, p.dtype)
     f = force_layers(p, below_b, mu_cell, ~below_solid, jnp.asarray(sol) if has_solid else None, mu_wall, k=k,
-                     lindley_fn=_lindley, fused=True)
+                     lindley_fn=lindley_walk, fused=True)
     return {"load": f.load, "push": f.push[0], "resist": f.resist, "carry_right": f.carry[0],
             "carry_left": f.carry[1], "rest": f.at_rest, "rho": f.rho, "contact_mu": mu_cell}
 
@@ -213,12 +227,12 @@ def _bodies(excess, pushed, rest_p, load, tau):
     """
     a = jnp.where(pushed, excess, 0.0)
     pi = jnp.where(pushed, rest_p, 0.0)
-    lind = _lindley(a, pi)
+    lind = lindley_walk(a, pi)
     tol = CARRY_TOL * (1.0 + load)
     fire = jax.nn.sigmoid((lind - tol) / tau)
     # V(y) = a(y) + pi(y+1) V(y+1) - (1 - pi(y+1)) tol(y)
     pi_next = shift_x(pi, 1, 0.0)
-    v = _affine(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
+    v = affine_walk(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
     beta = jax.nn.sigmoid((v + shift_x(lind, -1, 0.0)) / tau)
     return pi, beta, fire
 
@@ -295,19 +309,19 @@ def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
     a = jnp.where(pushed, excess, 0.0)
     c = jnp.where(pushed, resist, 0.0)
     pi = jnp.where(pushed, rest_p, 0.0)
-    lind = _lindley(a, pi)
+    lind = lindley_walk(a, pi)
     tol = CARRY_TOL * (1.0 + load)
     # Moments of the carried end part: restart where the carry is 0 (a step: no gradient through the kink).
     g = jax.lax.stop_gradient((lind > 0).astype(a.dtype))
-    m_c = _affine(g * c, g * pi)
-    q_c = _affine(g * c * c, g * pi)
+    m_c = affine_walk(g * c, g * pi)
+    q_c = affine_walk(g * c * c, g * pi)
     prev = lambda y: shift_x(y, -1, 0.0)
     u = pi * prev(lind) + a  # the head's own excess plus the carried part (not clamped at 0)
     fire = exceed_prob(u - tol, pi * prev(m_c) + c, pi * prev(q_c) + c * c, sigma)
     pi_next = shift_x(pi, 1, 0.0)
-    v = _affine(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
-    m_v = _affine(c, pi_next, reverse=True)
-    q_v = _affine(c * c, pi_next, reverse=True)
+    v = affine_walk(a - (1.0 - pi_next) * tol, pi_next, reverse=True)
+    m_v = affine_walk(c, pi_next, reverse=True)
+    q_v = affine_walk(c * c, pi_next, reverse=True)
     beta = exceed_prob(v + prev(lind), m_v + prev(m_c), q_v + prev(q_c), sigma)
     return pi, beta, fire
 
@@ -375,7 +389,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     # Proposals (before acceptance), for the squeeze test: conditional on the grain being there.
     # Pc(y) = rho(y) beta(y) (fire(y) vac(y+1) + p(y+1) Pc(y+1)).
     def proposing(rho_, beta_, fire_, vac_next, p_next_fn):
-        return _affine(rho_ * beta_ * fire_ * vac_next, rho_ * beta_ * p_next_fn, reverse=True)
+        return affine_walk(rho_ * beta_ * fire_ * vac_next, rho_ * beta_ * p_next_fn, reverse=True)
 
     pc_r = proposing(rho_r, beta_r, fire_r, shift_x(vac, 1, 0.0), shift_x(p, 1, 0.0))
     pc_l = flip(proposing(flip(rho_l), flip(beta_l), flip(fire_l), flip(shift_x(vac, -1, 0.0)),
@@ -386,7 +400,7 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     link_l = pi_l * beta_l
 
     def survival(sq, link_prev):
-        return _affine((1.0 - sq) * (1.0 - link_prev), (1.0 - sq) * link_prev)
+        return affine_walk((1.0 - sq) * (1.0 - link_prev), (1.0 - sq) * link_prev)
 
     q_r = survival(squeezed, shift_x(link_r, -1, 0.0))
     q_l = flip(survival(flip(squeezed), flip(shift_x(link_l, 1, 0.0))))
@@ -396,8 +410,8 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
     acc_r = fire_r * q_r * shift_x(free0, 1, 0.0) * (1.0 - 0.5 * shift_x(prop_l, 2, 0.0))
     acc_l = fire_l * q_l * shift_x(free0, -1, 0.0) * (1.0 - 0.5 * shift_x(prop_r, -2, 0.0))
     # Trains: T(y) = pi beta (acc(y) + T(y+1)).
-    t_r = _affine(pi_r * beta_r * acc_r, pi_r * beta_r, reverse=True)
-    t_l = flip(_affine(flip(pi_l * beta_l * acc_l), flip(pi_l * beta_l), reverse=True))
+    t_r = affine_walk(pi_r * beta_r * acc_r, pi_r * beta_r, reverse=True)
+    t_l = flip(affine_walk(flip(pi_l * beta_l * acc_l), flip(pi_l * beta_l), reverse=True))
     head_in = shift_x(pi_r * beta_r * acc_r, -1, 0.0) + shift_x(pi_l * beta_l * acc_l, 1, 0.0)
 
     # Carried stacks, bottom-up over rows.
@@ -414,9 +428,9 @@ def relaxed_friction_step(p, params, solid=None, *, k=PUSH_K, step_thrust=True, 
         fl_next = shift_x(free_, -1, 0.0)
         # ok(x) = free(x+1) (1 - cand_l(x+2)) + (1 - pi beta(x)) T(x+1) + cand(x+1) ok(x+1); the factor
         # (1 - pi beta) keeps a cell's inflow within its capacity (it is 1 on binary states).
-        ok_r = _affine(fr_next * (1.0 - shift_x(cand_l, 2, 0.0)) + (1.0 - lr) * shift_x(tr, 1, 0.0),
+        ok_r = affine_walk(fr_next * (1.0 - shift_x(cand_l, 2, 0.0)) + (1.0 - lr) * shift_x(tr, 1, 0.0),
                        shift_x(cand_r, 1, 0.0), reverse=True)
-        ok_l = _affine(fl_next * (1.0 - shift_x(cand_r, -2, 0.0)) + (1.0 - ll) * shift_x(tl, -1, 0.0),
+        ok_l = affine_walk(fl_next * (1.0 - shift_x(cand_r, -2, 0.0)) + (1.0 - ll) * shift_x(tl, -1, 0.0),
                        shift_x(cand_l, -1, 0.0))
         k_r = cand_r * ok_r
         k_l = cand_l * ok_l
@@ -449,7 +463,7 @@ def _soft_forces3d(p, sol, mu_grain, mu_floor, mu_wall, k):
     below_solid = below(jnp.asarray(s), True)
     mu_cell = contact_mu(below_solid, mu_grain, mu_floor, p.dtype)
     f = force_layers(p, below_b, mu_cell, ~below_solid, jnp.asarray(s) if has_solid else None, mu_wall, k=k,
-                     lindley_fn=_lindley, fused=True)
+                     lindley_fn=lindley_walk, fused=True)
     return f, mu_cell
 
 
@@ -462,7 +476,7 @@ def _step_thrusts_rounded(p, solid):
 
 def _survival(kill, link_prev):
     """P(no killed grain from a body's tail to x), forward along the last axis (the 2D twin's survival scan)."""
-    return _affine((1.0 - kill) * (1.0 - link_prev), (1.0 - kill) * link_prev)
+    return affine_walk((1.0 - kill) * (1.0 - link_prev), (1.0 - kill) * link_prev)
 
 
 def _prefer_prob(diff, resist, temp, disordered):
@@ -609,7 +623,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     link = gm(jnp.multiply, pi, beta)
 
     def proposing(fire_q):
-        return U(gm(lambda r, b, fq, va, pp: _affine(r * b * fq * nxt(va), r * b * nxt(pp), reverse=True),
+        return U(gm(lambda r, b, fq, va, pp: affine_walk(r * b * fq * nxt(va), r * b * nxt(pp), reverse=True),
                     rho, beta, fire_q, vac_v, p_v))
 
     # 4. Squeeze (conditional), then the proposing unsqueezed memberships M_x, M_y.
@@ -632,7 +646,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
     acc = gm(lambda fi, qq, fs: fi * qq * nxt(fs), fire, q, V(free0[None] * share))
 
     def trains(scale):
-        return U(gm(lambda s, lk, a: _affine(s * lk * a, s * lk, reverse=True), scale, link, acc))
+        return U(gm(lambda s, lk, a: affine_walk(s * lk * a, s * lk, reverse=True), scale, link, acc))
 
     # 7. The exclusivity guard.
     avail = jnp.maximum(p - grav_out, 0.0)
@@ -657,7 +671,7 @@ def _relaxed_friction_step3d(p, params, solid=None, *, k=PUSH_K, step_thrust=Tru
         unclaimed = jnp.stack([functools.reduce(jnp.multiply, [1.0 - claim[i] for i in range(4) if i != j])
                                for j in range(4)])
         c_v = V(cand, True)
-        ok = gm(lambda fu, lk_, tv, cv: _affine(nxt(fu) + (1.0 - lk_) * nxt(tv), nxt(cv), reverse=True),
+        ok = gm(lambda fu, lk_, tv, cv: affine_walk(nxt(fu) + (1.0 - lk_) * nxt(tv), nxt(cv), reverse=True),
                 V(free_[None] * unclaimed, True), V(lk, True), V(tr, True), c_v)
         ks = U(gm(jnp.multiply, c_v, ok), True)
         return tr * gt[None] + ks, ks
