@@ -103,7 +103,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxca.lattice import grouped, neighbour, scan_x
+from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x, shift_x
 
 PUSH_K = 1.0
 """Geometry constant k = tan(alpha) of the half-grain contact: 45 degrees, the
@@ -172,33 +172,26 @@ def lindley(a, member, less=None):
 
 
 def along(fn, axis, reverse, *arrays):
-    """Apply a last-axis recursion ``fn(*arrays)`` along ``axis`` of each array, walking backwards if ``reverse``."""
-    def view(a):
-        a = jnp.moveaxis(a, axis, -1)
-        return a[..., ::-1] if reverse else a
+    """Apply a last-axis recursion ``fn(*arrays)`` along ``axis`` of each array, walking backwards if ``reverse``.
 
-    out = fn(*(view(a) for a in arrays))
-    return jnp.moveaxis(out[..., ::-1] if reverse else out, -1, axis)
-
-
-def _shift_x(a, d, fill):
-    """b[x] = a[x + d] along the last axis, ``fill`` outside."""
-    n = a.shape[-1]
-    pad = jnp.full(a.shape[:-1] + (abs(d),), fill, a.dtype)
-    if d > 0:
-        return jnp.concatenate([a[..., d:], pad], axis=-1)
-    return jnp.concatenate([pad, a[..., : n + d]], axis=-1)
+    ``fn`` runs on the line views (:func:`jaxca.lattice.line_view`) and its
+    result is returned in the arrays' own frame.
+    """
+    out = fn(*(line_view(a, axis, reverse) for a in arrays))
+    return line_unview(out, axis, reverse)
 
 
 # ---------------------------------------------------------------- step thrust
-def _terraces(grain_below, blocked_below, reverse):
+def terraces(grain_below, blocked_below, reverse):
     """Along the last axis: the length of the run of grains below that starts at x, and whether it drops.
 
-    Walking towards -x (``reverse``, the run from x towards +x) or +x (from
-    x towards -x): ``length`` counts the grains of the row below from x on
-    (0 where the cell below x holds none), and ``drop`` says the run ends at
-    a vacant cell below, not at a solid or at the domain's edge.  One
-    sequential walk (int32 and bool, exact).
+    ``grain_below``, ``blocked_below``: bool ``(..., nx)``, the cell below
+    each cell holds a grain (or glued cell) / is blocked.  Walking towards
+    -x (``reverse``, the run from x towards +x) or +x (from x towards -x):
+    returns ``(length, drop)``, int32 and bool ``(..., nx)``: ``length``
+    counts the grains of the row below from x on (0 where the cell below x
+    holds none), and ``drop`` says the run ends at a vacant cell below, not
+    at a solid or at the domain's edge.  One sequential walk (exact).
     """
     def walk(c, x):
         n, d = c
@@ -222,12 +215,12 @@ def _step_slope(blocked_row, grain_below, blocked_below):
     domain edge is no step down (no slope).  Mirror for -x; a grain open on
     both sides gets the difference.
     """
-    n_r, drop_r = _terraces(grain_below, blocked_below, reverse=True)
-    n_l, drop_l = _terraces(grain_below, blocked_below, reverse=False)
-    m_r = _shift_x(jnp.where(drop_r, n_r, 0), 1, 0)
-    m_l = _shift_x(jnp.where(drop_l, n_l, 0), -1, 0)
-    open_r = ~_shift_x(blocked_row, 1, True)
-    open_l = ~_shift_x(blocked_row, -1, True)
+    n_r, drop_r = terraces(grain_below, blocked_below, reverse=True)
+    n_l, drop_l = terraces(grain_below, blocked_below, reverse=False)
+    m_r = shift_x(jnp.where(drop_r, n_r, 0), 1, 0)
+    m_l = shift_x(jnp.where(drop_l, n_l, 0), -1, 0)
+    open_r = ~shift_x(blocked_row, 1, True)
+    open_l = ~shift_x(blocked_row, -1, True)
     t_r = jnp.where(open_r & (m_r > 0), 1.0 / jnp.maximum(m_r, 1), 0.0)
     t_l = jnp.where(open_l & (m_l > 0), 1.0 / jnp.maximum(m_l, 1), 0.0)
     return t_r - t_l
@@ -242,9 +235,9 @@ def step_slopes(blocked, grain_below, blocked_below):
     each cell and the blocked cells below each cell.
     """
     axes = range(1, blocked.ndim)
-    lines = [[jnp.moveaxis(a, axis, -1) for axis in axes] for a in (blocked, grain_below, blocked_below)]
+    lines = [[line_view(a, axis) for axis in axes] for a in (blocked, grain_below, blocked_below)]
     slopes = grouped(_step_slope, *lines)
-    return jnp.stack([jnp.moveaxis(sl, -1, axis) for sl, axis in zip(slopes, axes)])
+    return jnp.stack([line_unview(sl, axis) for sl, axis in zip(slopes, axes)])
 
 
 # ---------------------------------------------------------------- the pass
@@ -284,7 +277,7 @@ def _layer(carry, x, *, mu_wall, w_n, w_h, k, lindley_fn, fused):
     # The 2D twin shifts rows by concatenation, as it did before it shared this pass: XLA fuses the
     # two forms differently, and this keeps the twin's float32 results bit for bit (the exact rule's
     # bool masks are the same either way).
-    nb = neighbour if n_axes > 1 else (lambda a, d, fill: _shift_x(a, d[0], fill))
+    nb = neighbour if n_axes > 1 else (lambda a, d, fill: shift_x(a, d[0], fill))
     rho = functools.reduce(both, [bb] + [nb(bb, d, True) for d in around(n_axes)])
     lam = but_not(bb, rho)  # lies on B
     m = both(grain, rho)  # a resting grain
@@ -375,10 +368,10 @@ def force_layers(grain, below_blocked, mu, below_open, solid=None, mu_wall=None,
 class Forces(NamedTuple):
     """Output of :func:`force_pass` (grain weights; per cell ``(nz, *horizontal)`` unless stated).
 
-    Per-axis fields carry a leading axis of length A (the number of
-    horizontal axes, :attr:`n_axes`); the properties :attr:`push`,
-    :attr:`step_thrust`, :attr:`carry_right` and :attr:`carry_left` are
-    the views the 2D and 3D callers read.
+    Per-axis fields carry a leading axis of length A, the number of
+    horizontal axes (1 on a 2D lattice, 2 on a cubic one): on a 2D lattice
+    ``pushes[0]`` is D, ``thrusts[0]`` the step thrust and ``carry[0]``,
+    ``carry[1]`` are c_+x, c_-x.
     """
 
     load: jnp.ndarray  # N: normal force at the base of every grain (0 elsewhere)
@@ -391,30 +384,6 @@ class Forces(NamedTuple):
     wall: jnp.ndarray  # scalar: vertical load held by wall friction
     contact_mu: jnp.ndarray  # mu of each cell's contact with the cell below
     thrusts: jnp.ndarray  # (A, ...): W tan(beta) of step-edge grains along each axis, signed
-
-    @property
-    def n_axes(self) -> int:
-        return self.pushes.shape[0]
-
-    @property
-    def push(self):
-        """D: ``(nz, nx)`` on a 2D lattice, ``(A, nz, nx, ny)`` (D_x, D_y) on a cubic one."""
-        return self.pushes[0] if self.n_axes == 1 else self.pushes
-
-    @property
-    def step_thrust(self):
-        """W tan(beta), shaped as :attr:`push`."""
-        return self.thrusts[0] if self.n_axes == 1 else self.thrusts
-
-    @property
-    def carry_right(self):
-        """c_+x, the carry towards +x."""
-        return self.carry[0]
-
-    @property
-    def carry_left(self):
-        """c_-x, the carry towards -x."""
-        return self.carry[1]
 
 
 def below(a, fill):

@@ -6,7 +6,7 @@ import pytest
 
 from jaxca import Friction, engine, metrics, scenes
 from jaxca.engine import simulate
-from jaxca.forces import force_pass as force_pass3d
+from jaxca.forces import force_pass
 from jaxca.rules import FRICTION3D, MOORE3D
 
 FIRST_SLIDE = FRICTION3D.first_slide
@@ -31,7 +31,7 @@ def _random_pile(rng, shape=(5, 9, 9), p=0.6, solids=True):
 
 
 def test_load_balance_on_a_heap(moore_heap):
-    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    f = force_pass(jnp.asarray(moore_heap), None, 0.9, 0.43)
     # A settled heap: every grain rests or lies, so the floor carries every grain's weight.
     assert np.asarray(f.at_rest).sum() > 0.5 * moore_heap.sum()
     total = float(np.sum(f.floor) + f.absorbed + f.wall)
@@ -50,7 +50,7 @@ def test_load_balance_with_solids_and_walls(pile_among_solids):
     """A settled pile among solid cells: floor + solids + domain sides + wall friction carry every grain."""
     occ, solid = pile_among_solids
     settled = np.asarray(simulate(scenes.Scene("pile3d", occ, solid), MOORE3D, seeds=1, seed=0).occ[0])
-    f = force_pass3d(jnp.asarray(settled), jnp.asarray(solid), 0.02, 0.02, 0.6)  # weak friction: carries reach walls
+    f = force_pass(jnp.asarray(settled), jnp.asarray(solid), 0.02, 0.02, 0.6)  # weak friction: carries reach walls
     total = float(np.sum(f.floor) + f.absorbed + f.wall)
     assert total == pytest.approx(settled.sum(), rel=1e-5)
     assert float(f.absorbed) > 0 and float(f.wall) > 0  # solids carry part of it; wall friction engages
@@ -59,24 +59,24 @@ def test_load_balance_with_solids_and_walls(pile_among_solids):
 
 def test_pushes_are_symmetric_under_quarter_turn_and_mirror(moore_heap):
     """Rotating the heap by 90 degrees rotates the push 2-vector; mirroring x flips D_x."""
-    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    f = force_pass(jnp.asarray(moore_heap), None, 0.9, 0.43)
     rot = np.rot90(moore_heap, axes=(1, 2))  # new[x, y] = old[y, n - 1 - x]: D rotates with it
-    g = force_pass3d(jnp.asarray(rot.copy()), None, 0.9, 0.43)
-    dx, dy = np.asarray(f.push)
-    gx, gy = np.asarray(g.push)
+    g = force_pass(jnp.asarray(rot.copy()), None, 0.9, 0.43)
+    dx, dy = np.asarray(f.pushes)
+    gx, gy = np.asarray(g.pushes)
     np.testing.assert_allclose(gx, np.rot90(-dy, axes=(1, 2)), atol=1e-5)
     np.testing.assert_allclose(gy, np.rot90(dx, axes=(1, 2)), atol=1e-5)
     np.testing.assert_allclose(np.asarray(g.load), np.rot90(np.asarray(f.load), axes=(1, 2)), rtol=1e-5)
-    m = force_pass3d(jnp.asarray(moore_heap[:, ::-1].copy()), None, 0.9, 0.43)
-    np.testing.assert_allclose(np.asarray(m.push[0]), -dx[:, ::-1], atol=1e-5)
-    np.testing.assert_allclose(np.asarray(m.push[1]), dy[:, ::-1], atol=1e-5)
+    m = force_pass(jnp.asarray(moore_heap[:, ::-1].copy()), None, 0.9, 0.43)
+    np.testing.assert_allclose(np.asarray(m.pushes[0]), -dx[:, ::-1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.pushes[1]), dy[:, ::-1], atol=1e-5)
 
 
 def test_pushes_point_outward_on_a_heap(moore_heap):
-    f = force_pass3d(jnp.asarray(moore_heap), None, 0.9, 0.43)
+    f = force_pass(jnp.asarray(moore_heap), None, 0.9, 0.43)
     nz, nx, ny = moore_heap.shape
     x, y = np.meshgrid(np.arange(nx) - (nx - 1) / 2, np.arange(ny) - (ny - 1) / 2, indexing="ij")
-    dx, dy = np.asarray(f.push)
+    dx, dy = np.asarray(f.pushes)
     radial = (dx * x + dy * y)[f.at_rest]
     assert radial.sum() > 0 and (radial < -1e-6).mean() < 0.1
 
@@ -186,16 +186,6 @@ def _pyramid(shape=(3, 9, 11), c=(4, 5)):
     occ[1, x - 1:x + 2, y - 1:y + 2] = True
     occ[2, x, y] = True
     return occ
-
-
-def test_line_views_invert_on_a_non_square_lattice():
-    from jaxca.rules.friction import _lines, _unlines
-
-    a = jnp.asarray(np.arange(3 * 5 * 7).reshape(3, 5, 7))
-    for axis in (1, 2):
-        lines = _lines(a, axis)
-        assert lines.shape == (a.size // a.shape[axis], a.shape[axis])
-        assert np.array_equal(np.asarray(_unlines(lines, a.shape, axis)), np.asarray(a))
 
 
 @pytest.mark.slow  # 27 s (the default tier's budget)
