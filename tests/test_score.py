@@ -12,7 +12,7 @@ from calibrate.targets import Target
 from jaxca import Friction, metrics, simulate
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
 from jaxca.lattice import CELL_MM
-from jaxca.metrics import crest_cells as _crest_cells
+from jaxca.metrics import crest_cells
 from jaxca.rules import FRICTION, FRICTION3D, MOORE3D
 from jaxca.rules.friction import STOCHASTIC_FRICTION
 from jaxca.rules.friction import STOCHASTIC_FRICTION3D
@@ -84,7 +84,7 @@ def test_hot_stochastic_3d_rule_keeps_mass_and_spreads_more():
 def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     """x decisions read the low 16 bits of the extra plane, y the high 16, each at its own cell in every line view."""
     from jaxca.rules.base import Context
-    from jaxca.rules.friction import _lines
+    from jaxca.lattice import line_view
 
     seen = []
 
@@ -99,10 +99,11 @@ def test_stochastic_3d_decisions_along_x_and_y_use_independent_bits():
     cases = [(axis, flipped) for axis in (1, 2) for flipped in (False, True)]
     with patch("jaxca.rules.friction._random_bodies", fake):
         for axis, flipped in cases:
-            STOCHASTIC_FRICTION3D._bodies(ctx, None, _lines(jnp.zeros(shape, bool), axis), None, None, axis, flipped)
+            pushed = line_view(jnp.zeros(shape, bool), axis, flat=True)
+            STOCHASTIC_FRICTION3D._bodies(ctx, None, pushed, None, None, axis, flipped)
     for (axis, flipped), u in zip(cases, seen):
         half = low if axis == 1 else low + 100
-        want = np.asarray(_lines(jnp.asarray((half + 0.5) / 65536, jnp.float32), axis))
+        want = np.asarray(line_view(jnp.asarray((half + 0.5) / 65536, jnp.float32), axis, flat=True))
         np.testing.assert_array_equal(u, want[..., ::-1] if flipped else want)
 
 
@@ -128,7 +129,7 @@ def test_score_crest_in_3d_is_crest3d():
     lattices = [rng.random((5, 9, 7)) < p for p in (0.1, 0.3, 0.6)] + [np.zeros((5, 9, 7), bool)]
     lattices[-1][0, 4, 3] = True  # one grain
     for occ in lattices:
-        w, h = _crest_cells(jnp.asarray(occ))
+        w, h = crest_cells(jnp.asarray(occ))
         c = metrics.crest3d(occ)
         assert abs(float(w) * CELL_MM - c["diameter_mm"]["mean"]) < 1e-4
         assert float(h) * CELL_MM == c["height_mm"]["mean"]
