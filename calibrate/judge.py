@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxca import scenes
 from jaxca.coefficients import Friction
-from jaxca.rules import FRICTION, FRICTION3D, with_disorder
+from jaxca.rules import threshold_rule
 from jaxca.sweeps import ensemble_crests
 
 DIMS = (2, 3)
@@ -46,10 +46,10 @@ def small_scene(dim: int = 2):
     return scenes.cylinder(11, 8, margin=24) if dim == 2 else scenes.cylinder3d(diameter=7, height=5, margin=7)
 
 
-def rule_for(scene, disordered: bool = False):
-    """The exact friction rule of the scene's dimension: FRICTION (2D) or FRICTION3D, or their disordered forms."""
-    rule = FRICTION3D if scene.ndim == 3 else FRICTION
-    return with_disorder(rule) if disordered else rule
+def rule_for(scene, disordered: bool = False, dynamic: bool = False):
+    """The exact friction rule of the scene's dimension (FRICTION or FRICTION3D), with disorder and dynamic
+    friction where asked (:func:`jaxca.rules.threshold_rule`)."""
+    return threshold_rule(scene.ndim, disordered, dynamic)
 
 
 def crest_at(candidates: Friction, *, seeds=64, seed=0, scene=None, max_steps=3000, progress=False,
@@ -62,7 +62,8 @@ def crest_at(candidates: Friction, *, seeds=64, seed=0, scene=None, max_steps=30
         makes one from a list); ``k = 1`` when every field is a scalar.  Any
         ``sigma > 0`` runs the rule with quenched friction disorder
         (:data:`jaxca.rules.FRICTION_DISORDER`), otherwise the paper's rule
-        (the two are the same bit for bit at sigma 0).
+        (the two are the same bit for bit at sigma 0); given dynamic
+        coefficients run the rule with dynamic friction.
       seeds: ensemble size per set.
       scene: 2D or 3D (default: the 2D :func:`default_scene`); a 3D scene
         runs :data:`jaxca.rules.FRICTION3D` and its width is the mean
@@ -81,7 +82,7 @@ def crest_at(candidates: Friction, *, seeds=64, seed=0, scene=None, max_steps=30
                          f" {type(candidates).__name__}")
     candidates.check()
     scene = scene or default_scene()
-    rule = rule_for(scene, bool(np.any(np.asarray(candidates.sigma) > 0)))
+    rule = rule_for(scene, bool(np.any(np.asarray(candidates.sigma) > 0)), candidates.dynamic)
     k = candidates.size() or 1
     return ensemble_crests(scene, rule, {"friction": candidates}, k, seeds=seeds, seed=seed, max_steps=max_steps,
                            progress=progress, stop_at_edge=stop_at_edge)

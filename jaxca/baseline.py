@@ -78,12 +78,26 @@ def _accept(choice, moves, ranks, prio):
 
 
 def _commit(occ, movers, moves):
+    """The new grains and the cells a grain arrived in (the next step's moving grains)."""
     leaving = np.zeros(occ.shape, bool)
     arriving = np.zeros(occ.shape, bool)
     for mv, d in zip(movers, moves):
         leaving |= mv
         arriving |= _shift_nd(mv, tuple(-o for o in d), False)
-    return (occ & ~leaving) | arriving
+    return (occ & ~leaving) | arriving, arriving
+
+
+def _coefficient(static, dynamic, moving, z, axes):
+    """A contact's coefficient at layer ``z``: per member ``(B, 1...)``, or per cell where grains are in motion.
+
+    ``static``, ``dynamic``: float ``(B,)`` (``dynamic`` ``None``: static friction only); ``moving``: bool
+    ``(B, nz, ...)`` or ``None``; ``axes``: the number of horizontal axes.
+    """
+    f32 = np.float32
+    s = f32(static).reshape((-1,) + (1,) * axes)
+    if moving is None or dynamic is None:
+        return s
+    return np.where(moving[:, z], f32(dynamic).reshape((-1,) + (1,) * axes), s)
 
 
 # --------------------------------------------------------------------------- Moore (Table 2)
@@ -170,20 +184,21 @@ def step_slope(blocked_row, grain_below, blocked_below):
     return t_r - t_l
 
 
-def force_pass(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
+def force_pass(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K, moving=None, dynamic=(None, None, None)):
     """Loads, pushes and carries of B lattices, level floor (see :func:`jaxca.forces.force_pass`).
 
     Returns a dict of float32 ``(B, nz, nx)`` arrays ``load``, ``push``,
     ``resist``, ``carry_right``, ``carry_left``, ``contact_mu`` and bool
     ``at_rest``; the push includes the step thrust (as the friction rule uses it).
+    With ``moving`` (bool ``(B, nz, nx)``, the grains in motion) a moving
+    grain's contacts take the ``dynamic`` coefficients (grain, floor, wall;
+    float ``(B,)``).
     """
     f32 = np.float32
     b, nz, nx = occ.shape
     has_solid = solid is not None
     sol = np.broadcast_to(solid if has_solid else np.zeros((nz, nx), bool), occ.shape)
     blocked = occ | sol
-    mu_grain, mu_floor = f32(mu_grain)[:, None], f32(mu_floor)[:, None]
-    mu_wall = f32(mu_wall)[:, None]
     out = {name: np.zeros(occ.shape, f32) for name in ("load", "push", "resist", "carry_right", "carry_left",
                                                         "contact_mu", "thrust")}
     out["at_rest"] = np.zeros(occ.shape, bool)
@@ -200,14 +215,16 @@ def force_pass(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
         n = np.where(o, f32(1) + v_in, f32(0))
         d = np.where(at_rest, h_in, f32(0))
         thrust = np.where(at_rest, step_slope(o | s, bgr, bb), f32(0))
-        mu = np.where(bs, mu_floor, mu_grain)
+        mu_g, mu_f, mu_w = (_coefficient(st, dy, moving, z, 1) for st, dy in zip((mu_grain, mu_floor, mu_wall),
+                                                                                 dynamic))
+        mu = np.where(bs, mu_f, mu_g)
         c = np.where(at_rest, mu * n, f32(0))
         c_r = _lindley(d - c, at_rest)
         c_l = _lindley((-d - c)[:, ::-1], at_rest[:, ::-1])[:, ::-1]
         shear = np.where(at_rest, d + _sx(c_r, -1, 0) - _sx(c_l, 1, 0) - c_r + c_l, f32(0))
         if has_solid:
             e = np.where(_sx(s, 1, False), c_r, f32(0)) + np.where(_sx(s, -1, False), c_l, f32(0))
-            held = np.minimum(mu_wall * e, n)
+            held = np.minimum(mu_w * e, n)
         else:
             held = np.zeros_like(n)
         n_down = n - held
@@ -273,7 +290,7 @@ def _field(bits, spec):
     return (bits[plane] >> np.uint32(shift)) & np.uint32((1 << width) - 1) if width < 32 else bits[plane]
 
 
-def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
+def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, moving=None, dynamic=(None, None, None)):
     """One step of the friction rule for B members on a level floor without glued cells.
 
     Args:
@@ -281,6 +298,13 @@ def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
       bits: uint32 ``(planes, B, nz, nx)`` random planes in the layout of
         :func:`jaxca.engine.bit_layout` (``layout`` is its result).
       mu_grain, mu_floor, mu_wall: float ``(B,)``.
+      moving: bool like ``occ``, the grains that arrived in their cell in the
+        previous step, for dynamic friction (their contacts take the
+        ``dynamic`` coefficients, grain, floor and wall, float ``(B,)``);
+        ``None``: static friction only.
+
+    Returns:
+      the new grains, and with ``moving`` also the cells a grain arrived in.
     """
     b, nz, nx = occ.shape
     _, coin_spec, prio_spec = layout
@@ -293,7 +317,7 @@ def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
     left, right = at(0, -1), at(0, 1)
     down, go_left, go_right = _moore_masks(occ, blocked, coin)
     gravity = np.where(down, 1, np.where(go_left, 2, np.where(go_right, 3, 0)))
-    f = force_pass(occ, solid, mu_grain, mu_floor, mu_wall)
+    f = force_pass(occ, solid, mu_grain, mu_floor, mu_wall, moving=moving, dynamic=dynamic)
     push_r = f["at_rest"] & ((f["carry_right"] > 0) | (f["push"] > 0))
     push_l = f["at_rest"] & ((f["carry_left"] > 0) | (f["push"] < 0))
     end_r, in_r = _bodies(f["push"] - f["resist"], push_r, ~right, f["load"])
@@ -312,8 +336,18 @@ def friction_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout):
     keep_r, keep_l = in_r & ok_r, in_l & ok_l
     go_r = keep_r & np.take_along_axis(accepted[3], end_r, axis=-1)
     go_l = (keep_l & np.take_along_axis(accepted[4][flip], end_l, axis=-1))[flip]
-    go_r, go_l = _carry_stacks(occ, solid, accepted, go_r, go_l, f["contact_mu"], mu_grain)
-    return _commit(occ, accepted[:3] + [go_r, go_l], FRICTION_MOVES)
+    go_r, go_l = _carry_stacks(occ, solid, accepted, go_r, go_l, f["contact_mu"],
+                               _grain_mu(occ, mu_grain, dynamic[0], moving, 1))
+    new, arriving = _commit(occ, accepted[:3] + [go_r, go_l], FRICTION_MOVES)
+    return new if moving is None else (new, arriving)
+
+
+def _grain_mu(occ, mu_grain, mu_grain_dynamic, moving, axes):
+    """Each cell's grain-on-grain coefficient, float32 ``(B, nz, ...)``: dynamic where the grain is in motion."""
+    per = np.broadcast_to(np.float32(mu_grain).reshape((-1,) + (1,) * (axes + 1)), occ.shape)
+    if moving is None or mu_grain_dynamic is None:
+        return per
+    return np.where(moving, np.float32(mu_grain_dynamic).reshape((-1,) + (1,) * (axes + 1)), per)
 
 
 def _run_claims(cand, train, free):
@@ -332,6 +366,7 @@ def _run_claims(cand, train, free):
 
 
 def _carry_stacks(occ, solid, accepted, go_r, go_l, contact_mu, mu_grain):
+    """Stacks riding on sliding grains (2D); ``mu_grain`` float32 ``(B, nz, nx)``, each candidate's own."""
     b, nz, nx = occ.shape
     taken = np.zeros(occ.shape, bool)
     busy = go_r | go_l
@@ -341,7 +376,6 @@ def _carry_stacks(occ, solid, accepted, go_r, go_l, contact_mu, mu_grain):
     free = ~occ & ~taken
     if solid is not None:
         free &= ~solid
-    mu_grain = np.float32(mu_grain)[:, None]
     below_r = np.zeros((b, nx), bool)
     below_l = np.zeros((b, nx), bool)
     body_r = np.zeros((b, nx), np.float32)
@@ -350,8 +384,8 @@ def _carry_stacks(occ, solid, accepted, go_r, go_l, contact_mu, mu_grain):
     out_l = np.zeros(occ.shape, bool)
     for z in range(nz):
         o, bz, fr, tr, tl, cmu = occ[:, z], busy[:, z], free[:, z], go_r[:, z], go_l[:, z], contact_mu[:, z]
-        cand_r = o & below_r & ~bz & (mu_grain >= body_r)
-        cand_l = o & below_l & ~bz & (mu_grain >= body_l)
+        cand_r = o & below_r & ~bz & (mu_grain[:, z] >= body_r)
+        cand_l = o & below_l & ~bz & (mu_grain[:, z] >= body_l)
         ok_r, claim_r, end_r = _run_claims(cand_r, tr, fr)
         ok_l, claim_l, end_l = _run_claims(cand_l[:, ::-1], tl[:, ::-1], fr[:, ::-1])
         ok_l, claim_l = ok_l[:, ::-1], claim_l[:, ::-1]
@@ -413,7 +447,7 @@ def moore3d_step(occ, solid, bits, layout):
     blocked = occ if solid is None else occ | solid
     choice = _moore3d_choice(occ, blocked, _field(bits, coin_spec))
     prio = [None if sp is None else _field(bits, sp) for sp in prio_spec]
-    return _commit(occ, _accept(choice, MOVES_3D, RANKS_3D, prio), MOVES_3D)
+    return _commit(occ, _accept(choice, MOVES_3D, RANKS_3D, prio), MOVES_3D)[0]
 
 
 def _moore3d_choice(occ, blocked, u):
@@ -508,7 +542,7 @@ def _fms(d, mu, n):
     return (d.astype(np.float64) - mu.astype(np.float64) * n.astype(np.float64)).astype(np.float32)
 
 
-def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
+def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K, moving=None, dynamic=(None, None, None)):
     """Loads, pushes and carries of B cubic lattices, level floor (see :func:`jaxca.forces.force_pass`).
 
     Returns a dict of float32 ``(B, nz, nx, ny)`` arrays ``load``, ``resist``,
@@ -518,13 +552,13 @@ def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
     (c_+x, c_-x, c_+y, c_-y) and bool ``at_rest``.  One loop over layers
     from the top; the carries are the 2D :func:`_lindley` along every x-line
     and y-line of a layer, the step thrust the 2D :func:`step_slope`.
+    ``moving`` and ``dynamic`` as in :func:`force_pass`.
     """
     f32 = np.float32
     b, nz, nx, ny = occ.shape
     has_solid = solid is not None
     sol = np.broadcast_to(solid if has_solid else np.zeros((nz, nx, ny), bool), occ.shape)
     blocked = occ | sol
-    mu_grain, mu_floor = f32(mu_grain)[:, None, None], f32(mu_floor)[:, None, None]
     out = {name: np.zeros(occ.shape, f32) for name in ("load", "resist", "contact_mu", "held")}
     out["push"] = np.zeros((2, *occ.shape), f32)
     out["carry"] = np.zeros((4, *occ.shape), f32)
@@ -542,7 +576,8 @@ def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
         lies = o & bb & ~at_rest
         n = np.where(o, f32(1) + v_in, f32(0))
         d = [np.where(at_rest, h, f32(0)) for h in h_in]
-        mu = np.where(bs, mu_floor, mu_grain)
+        mu_g, mu_f = (_coefficient(st, dy, moving, z, 2) for st, dy in zip((mu_grain, mu_floor), dynamic[:2]))
+        mu = np.where(bs, mu_f, mu_g)
         c = np.where(at_rest, mu * n, f32(0))
         carries, shear = [], []
         for a in (0, 1):
@@ -555,7 +590,7 @@ def force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, k=PUSH_K):
             carries += [c_p, c_m]
         if has_solid and mu_wall is not None:
             e = sum(np.where(_shift_nd(s, dd, False), cc, f32(0)) for dd, cc in zip(EDGE_DIRS_3D, carries))
-            held = np.minimum(f32(mu_wall)[:, None, None] * e, n)
+            held = np.minimum(_coefficient(mu_wall, dynamic[2], moving, z, 2) * e, n)
         else:
             held = np.zeros_like(n)
         n_down = n - held
@@ -607,7 +642,8 @@ def _trains3d(f, blocked, axis):
     return in_p, end_p, in_m, end_m
 
 
-def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, counts=None):
+def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, counts=None, moving=None,
+                    dynamic=(None, None, None)):
     """One step of the 3D friction rule (:data:`jaxca.rules.friction.FRICTION3D`), B members, level floor, no glue.
 
     Args:
@@ -621,13 +657,14 @@ def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, count
         sliding grain), and ``"cross"``, grains in an x-train and a y-train
         at once before the axis choice, and ``"wall"``, grains whose load
         wall friction holds in part (the tests read them).
+      moving, dynamic: dynamic friction, as in :func:`friction_step` (and so is the return value).
     """
     shape = occ.shape
     _, coin_spec, prio_spec = layout
     blocked = occ if solid is None else occ | solid
     u = _field(bits, coin_spec)
     gravity = _moore3d_choice(occ, blocked, u)
-    f = force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall)
+    f = force_pass3d(occ, solid, mu_grain, mu_floor, mu_wall, moving=moving, dynamic=dynamic)
     trains = [_trains3d(f, blocked, axis) for axis in (1, 2)]
     # A grain in an x-train and a y-train slides along the axis with the larger |D_a| + c_+a + c_-a
     # (a tie goes to x on the low coin bit); the train along the other axis is cancelled.
@@ -657,13 +694,15 @@ def friction3d_step(occ, solid, bits, mu_grain, mu_floor, mu_wall, layout, count
         acc_m = _flip(_lines3(accepted[len(MOVES_3D) + 2 * a + 1], axis))
         goes.append(_unrows(in_p & np.take_along_axis(acc_p, end_p, axis=-1), shape, axis + 1))
         goes.append(_unrows(_flip(in_m & np.take_along_axis(acc_m, end_m, axis=-1)), shape, axis + 1))
-    slides = _carry_stacks3d(occ, solid, accepted, goes, f["contact_mu"], mu_grain)
+    slides = _carry_stacks3d(occ, solid, accepted, goes, f["contact_mu"],
+                             _grain_mu(occ, mu_grain, dynamic[0], moving, 2))
     if counts is not None:
         slid, in_trains = sum(int(m.sum()) for m in slides), sum(int(g.sum()) for g in goes)
         for key, val in (("slid", slid), ("in_trains", in_trains), ("carried", slid - in_trains),
                          ("cross", int(both.sum())), ("wall", int((f["held"] > 0).sum()))):
             counts[key] = counts.get(key, 0) + val
-    return _commit(occ, accepted[:len(MOVES_3D)] + slides, FRICTION3D_MOVES)
+    new, arriving = _commit(occ, accepted[:len(MOVES_3D)] + slides, FRICTION3D_MOVES)
+    return new if moving is None else (new, arriving)
 
 
 def _carry_stacks3d(occ, solid, accepted, goes, contact_mu, mu_grain):
@@ -672,7 +711,7 @@ def _carry_stacks3d(occ, solid, accepted, goes, contact_mu, mu_grain):
     Bottom-up over layers; in each layer the 2D :func:`_run_claims` along the
     lines of each of the four directions (flipped for -x, -y), and a free
     cell claimed from two or more directions goes to none.  Returns the
-    movers of the slides +x, -x, +y, -y.
+    movers of the slides +x, -x, +y, -y.  ``mu_grain`` float32 ``(B, nz, nx, ny)``, each candidate's own.
     """
     b, nz, nx, ny = occ.shape
     taken = np.zeros(occ.shape, bool)
@@ -683,7 +722,6 @@ def _carry_stacks3d(occ, solid, accepted, goes, contact_mu, mu_grain):
     free = ~occ & ~taken
     if solid is not None:
         free &= ~solid
-    mu_grain = np.float32(mu_grain)[:, None, None]
     layer = (b, nx, ny)
 
     def view(a, j):  # direction j (+x, -x, +y, -y) as rows moving towards +last axis
@@ -699,7 +737,7 @@ def _carry_stacks3d(occ, solid, accepted, goes, contact_mu, mu_grain):
     for z in range(nz):
         o, bz, fr, cmu = occ[:, z], busy[:, z], free[:, z], contact_mu[:, z]
         trains = [g[:, z] for g in goes]
-        cands = [o & bl & ~bz & (mu_grain >= m) for bl, m in zip(belows, mus)]
+        cands = [o & bl & ~bz & (mu_grain[:, z] >= m) for bl, m in zip(belows, mus)]
         runs = [_run_claims(view(c, j), view(t, j), view(fr, j)) for j, (c, t) in enumerate(zip(cands, trains))]
         clash = sum(unview(r[1], j).astype(np.int32) for j, r in enumerate(runs)) > 1
         moving = []

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 
@@ -14,9 +15,9 @@ from jaxca.engine.memory import check_fits
 from jaxca.outputs import check_file
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.rules import RULES, get_rule
-from jaxca.coefficients import FIELDS, Friction, check_mu_wall_read
-from jaxca.rules.friction import with_disorder
-from jaxca.tilt import onset_angle
+from jaxca.coefficients import DYNAMIC, FIELDS, Friction, check_mu_wall_read
+from jaxca.rules.friction import with_disorder, with_dynamic
+from jaxca.tilt import tilt_angles
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,17 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cylinder domain width in cells (default: block + 2 x height, the Moore run-out bound)")
     s.add_argument("--lift-speed", type=float, default=None,
                    help="cylinder pipe lift speed, rows per step (default: pipe removed at t = 0)")
-    s.add_argument("--mu-grain", type=float, default=None,
-                   help=f"friction rule: grain-grain coefficient (default {MEASURED_MU['mu_grain']:g}, Table 4)")
-    s.add_argument("--mu-floor", type=float, default=None,
-                   help=f"friction rule: grain-floor coefficient (default {MEASURED_MU['mu_floor']:g}, Table 4)")
-    s.add_argument("--mu-wall", type=float, default=None,
-                   help=f"friction rule: grain-wall coefficient (default {MEASURED_MU['mu_wall']:g}; not measured in"
-                        " the paper; used only where the scene has walls)")
-    s.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
-                   help="friction rule: quenched friction disorder, each site's mu times exp(sigma xi - sigma^2/2),"
-                        " xi standard normal, drawn once per member and site (default: none, the paper's rule;"
-                        " 0 is the same rule bit for bit)")
+    _friction_flags(s, "friction rule: ", "used only where the scene has walls")
     s.add_argument("--tilt-substrate", choices=("floor", "grain"), default=None,
                    help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
     s.add_argument("--tilt-layers", type=pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
@@ -77,15 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parameter to sweep, repeatable (default: mu_floor=0.1:1.2:12 and mu_grain=0.3:1.5:13)")
     w.add_argument("--seeds", type=pos_int, default=64, help="ensemble size per value")
     w.add_argument("--seed", type=seed, default=0, help="base seed (the same keys for every value)")
-    w.add_argument("--mu-grain", type=float, default=None, help=f"fixed mu_grain (default {MEASURED_MU['mu_grain']:g},"
-                   " Table 4)")
-    w.add_argument("--mu-floor", type=float, default=None, help=f"fixed mu_floor (default {MEASURED_MU['mu_floor']:g},"
-                   " Table 4)")
-    w.add_argument("--mu-wall", type=float, default=None, help="fixed mu_wall (the cylinder has no walls once the pipe"
-                   " is lifted, so the sweep refuses it)")
-    w.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
-                   help="fixed quenched friction disorder sigma (default: none, the paper's rule); sweep it with"
-                        " --param sigma=START:STOP:NUM")
+    _friction_flags(w, "fixed ", "the cylinder has no walls once the pipe is lifted, so the sweep refuses it")
     w.add_argument("--width-cells", type=pos_int, default=21, help="cylinder block width, cells")
     w.add_argument("--height-cells", type=pos_int, default=14, help="cylinder block height, cells")
     w.add_argument("--max-steps", type=nonneg_int, default=3000, help="step cap")
@@ -99,6 +82,36 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_report_flags(b, "small ensembles and few steps, no sharding case (about 1 min)", "bench")
     return p
+
+
+FRICTION_FLAGS = {"mu_grain": "--mu-grain", "mu_floor": "--mu-floor", "mu_wall": "--mu-wall", "sigma": "--disorder",
+                  "mu_grain_dynamic": "--mu-grain-dynamic", "mu_floor_dynamic": "--mu-floor-dynamic",
+                  "mu_wall_dynamic": "--mu-wall-dynamic"}
+"""The command-line flag of each :class:`jaxca.Friction` field."""
+
+
+def _friction_flags(p, lead, wall_note):
+    """The friction flags of ``simulate`` and ``sweep``: the three contacts, static and dynamic, and --disorder."""
+    what = {"mu_grain": "grain-grain", "mu_floor": "grain-floor", "mu_wall": "grain-wall"}
+    for n, contact in what.items():
+        default = (f"default {MEASURED_MU[n]:g}, Table 4" if n != "mu_wall" else
+                   f"default {MEASURED_MU[n]:g}; not measured in the paper; {wall_note}")
+        p.add_argument(FRICTION_FLAGS[n], type=float, default=None, help=f"{lead}{contact} coefficient ({default})")
+    for n, contact in what.items():
+        p.add_argument(FRICTION_FLAGS[n + "_dynamic"], type=float, default=None,
+                       help=f"{lead}{contact} coefficient of dynamic friction, holding a grain in motion (it moved"
+                            f" in the previous step); at most {FRICTION_FLAGS[n]} (default: equal to it, static"
+                            " friction only)")
+    p.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
+                   help=f"{lead}quenched friction disorder sigma: each site's mu times exp(sigma xi - sigma^2/2), xi"
+                        " standard normal, drawn once per member and site (default: none, the paper's rule; 0 is the"
+                        " same rule bit for bit)")
+
+
+def _given_friction(args) -> dict:
+    """The friction fields the command line gives, by field name."""
+    return {n: getattr(args, "disorder" if n == "sigma" else n) for n in FRICTION_FLAGS
+            if getattr(args, "disorder" if n == "sigma" else n) is not None}
 
 
 def run_bench(args) -> dict:
@@ -132,11 +145,14 @@ def run_sweep(args) -> dict:
         check_file(args.plot, ".png", "--plot")
     specs = [_parse_range(t) for t in (args.param or ["mu_floor=0.1:1.2:12", "mu_grain=0.3:1.5:13"])]
     friction = _friction(args)
-    rule = get_rule("friction")
-    if args.disorder is not None or any(spec[0] == "sigma" for spec in specs):
+    rule = _friction_rule(get_rule("friction"), args)
+    if any(spec[0] == "sigma" for spec in specs):
         rule = with_disorder(rule)
+    if any(spec[0] in DYNAMIC for spec in specs):
+        rule = with_dynamic(rule)
     scene = scenes.cylinder(args.width_cells, args.height_cells, margin=3 * args.height_cells)
-    if args.mu_wall is not None or any(spec[0] == "mu_wall" for spec in specs):
+    if args.mu_wall is not None or args.mu_wall_dynamic is not None or any(
+            spec[0] in ("mu_wall", "mu_wall_dynamic") for spec in specs):
         check_mu_wall_read(scene)
     for name, *_, n in specs:  # one compiled ensemble per sweep: refuse one that cannot fit, before any value is made
         if name not in FIELDS:
@@ -193,7 +209,7 @@ def _check_flags(args):
                 raise ValueError(f"--{f.replace('_', '-')} does not apply to the tilt scene (its result is one onset"
                                  " angle, found by bisection on one lattice)")
     friction = args.rule.startswith("friction")  # friction, or friction3d on the 3D scene
-    for f in ("mu_grain", "mu_floor", "mu_wall", "disorder"):
+    for f in ("mu_grain", "mu_floor", "mu_wall", "disorder") + DYNAMIC:
         if getattr(args, f) is not None and not friction:
             raise ValueError(f"--{f.replace('_', '-')} is a friction-rule option; the {args.rule} rule does not"
                              " read it")
@@ -217,15 +233,28 @@ def _make_scene(args):
 
 
 def _friction(args) -> Friction:
-    """The :class:`jaxca.Friction` of the command line, checked once: Table 4 where a flag is not given."""
-    given = {n: getattr(args, n) for n in ("mu_grain", "mu_floor", "mu_wall") if getattr(args, n) is not None}
-    if args.disorder is not None:
-        given["sigma"] = args.disorder
+    """The :class:`jaxca.Friction` of the command line, checked once: Table 4 where a flag is not given, the
+    dynamic coefficients equal to the static ones where theirs is not given."""
     try:
-        return Friction(**given).check()
-    except ValueError as e:  # name the flag, not the field
-        flag = {"mu_grain": "--mu-grain", "mu_floor": "--mu-floor", "mu_wall": "--mu-wall", "sigma": "--disorder"}
-        raise ValueError(next((str(e).replace(n, f, 1) for n, f in flag.items() if str(e).startswith(n)), str(e)))
+        return Friction(**_given_friction(args)).check()
+    except ValueError as e:  # name the flags, not the fields
+        raise ValueError(_flag_text(str(e))) from None
+
+
+def _flag_text(text: str) -> str:
+    """A message about :class:`jaxca.Friction` fields, naming their command-line flags instead."""
+    names = "|".join(rf"\b{n}\b" for n in sorted(FRICTION_FLAGS, key=len, reverse=True))
+    return re.sub(names, lambda m: FRICTION_FLAGS[m.group(0)], text)
+
+
+def _friction_rule(rule, args):
+    """``rule`` in the form the command line asks for: with disorder if --disorder is given, with dynamic
+    friction if a dynamic coefficient is."""
+    if args.disorder is not None:
+        rule = with_disorder(rule)
+    if any(getattr(args, n) is not None for n in DYNAMIC):
+        rule = with_dynamic(rule)
+    return rule
 
 
 def run_tilt(args) -> dict:
@@ -234,10 +263,10 @@ def run_tilt(args) -> dict:
     t0 = time.perf_counter()
     substrate = args.tilt_substrate or "floor"
     layers = args.tilt_layers or 1
-    out = onset_angle(get_rule("friction"), _friction(args), substrate=substrate, layers=layers)
-    return {"scene": "tilt", "rule": "friction", "substrate": substrate, "layers": layers,
-            "onset_angle_deg": out["onset_deg"], "atan_mu_deg": out["atan_mu_deg"], "mu": out["mu"],
-            "resolution_deg": out["resolution_deg"], "wall_s": time.perf_counter() - t0}
+    friction = _friction(args)
+    out = tilt_angles(get_rule("friction"), friction, substrate=substrate, layers=layers)
+    return {"scene": "tilt", "rule": "friction", "substrate": substrate, "layers": layers, **out,
+            "params": friction.as_dict(), "wall_s": time.perf_counter() - t0}
 
 
 def run_simulate(args) -> dict:
@@ -252,12 +281,12 @@ def run_simulate(args) -> dict:
     args.max_steps = 2000 if args.max_steps is None else args.max_steps
     args.backend = args.backend or "dense"
     scene = _make_scene(args)
-    if args.mu_wall is not None:
+    if args.mu_wall is not None or args.mu_wall_dynamic is not None:
         check_mu_wall_read(scene)
     rule = get_rule({"moore": "moore3d", "friction": "friction3d"}.get(args.rule, args.rule)
                     if scene.ndim == 3 else args.rule)
-    if args.disorder is not None:
-        rule = with_disorder(rule)
+    if rule.param_names:
+        rule = _friction_rule(rule, args)
     params = {"friction": _friction(args)} if "friction" in rule.param_names else None
     t0 = time.perf_counter()
     res = simulate(scene, rule, seeds=args.seeds, seed=args.seed, max_steps=args.max_steps,
@@ -316,9 +345,11 @@ def _params_json(params) -> dict:
 
 def _text(out: dict) -> str:
     if out["scene"] == "tilt":
-        onset = "none below 80 deg" if out["onset_angle_deg"] is None else f"{out['onset_angle_deg']:.2f} deg"
-        return (f"tilt test ({out['substrate']}, {out['layers']} layer(s)): onset of sliding {onset},"
-                f" atan(mu = {out['mu']:g}) = {out['atan_mu_deg']:.2f} deg (grid {out['resolution_deg']} deg)")
+        angle = lambda a: "none below 80 deg" if a is None else f"{a:.2f} deg"  # noqa: E731
+        return (f"tilt test ({out['substrate']}, {out['layers']} layer(s)): a layer at rest starts to slide at"
+                f" {angle(out['onset_deg'])}, atan(mu = {out['mu']:g}) = {out['atan_mu_deg']:.2f} deg; a sliding"
+                f" layer stops below {angle(out['stop_deg'])}, atan(mu_dynamic = {out['mu_dynamic']:g}) ="
+                f" {out['atan_mu_dynamic_deg']:.2f} deg (grid {out['resolution_deg']} deg)")
     w, h = out["width_mm"], out["height_mm"]
     size = "diameter    " if len(out["shape_cells"]) == 3 else "crest width "
     lines = [

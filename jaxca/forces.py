@@ -271,7 +271,8 @@ class Layers(NamedTuple):
 def _layer(carry, x, *, mu_wall, w_n, w_h, k, lindley_fn, fused):
     """One layer of :func:`force_layers` (module docstring): loads in, shares for the layer below out."""
     v_in, h_in = carry  # (*h), (A, *h)
-    grain, bb, mu, below_open, side_solid = x
+    grain, bb, mu, below_open, side_solid, mu_wall_cells = x
+    mu_wall = mu_wall if mu_wall_cells is None else mu_wall_cells
     n_axes = grain.ndim
     dirs = directions(n_axes)
     # The 2D twin shifts rows by concatenation, as it did before it shared this pass: XLA fuses the
@@ -339,7 +340,8 @@ def force_layers(grain, below_blocked, mu, below_open, solid=None, mu_wall=None,
         for the exact rule, not solid for the twin); elsewhere it is
         absorbed (``Layers.to_solid``).
       solid: bool solid cells, or ``None``: then no wall term is traced.
-      mu_wall: grain-wall coefficient (traced); used only with ``solid``.
+      mu_wall: grain-wall coefficient (traced): a scalar, or one per cell
+        like ``grain`` (dynamic friction); used only with ``solid``.
       w_n, w_h: the weight of a grain and (2D tilt only) its horizontal
         component, or ``w_h=None`` for a level floor.
       k: half-grain geometry constant, static.
@@ -355,8 +357,10 @@ def force_layers(grain, below_blocked, mu, below_open, solid=None, mu_wall=None,
     layer = grain.shape[1:]
     wall = solid is not None and mu_wall is not None
     w_n = jnp.asarray(w_n, dtype)
-    xs = (grain, below_blocked, mu, below_open, solid if wall else None)
-    body = functools.partial(_layer, mu_wall=mu_wall, w_n=w_n, w_h=w_h, k=k, lindley_fn=lindley_fn, fused=fused)
+    per_cell = wall and jnp.ndim(mu_wall) == grain.ndim  # one coefficient per cell: scanned with its layer
+    xs = (grain, below_blocked, mu, below_open, solid if wall else None, mu_wall if per_cell else None)
+    body = functools.partial(_layer, mu_wall=None if per_cell else mu_wall, w_n=w_n, w_h=w_h, k=k,
+                             lindley_fn=lindley_fn, fused=fused)
     init = (jnp.zeros(layer, dtype), jnp.zeros((len(layer),) + layer, dtype))
     # Top layer first, by a reverse scan: the layers are read and written in place, never copied reversed.
     _, outs = jax.lax.scan(body, init, xs, reverse=True)
@@ -409,8 +413,10 @@ def force_pass(
       occ: bool ``(nz, nx)`` or ``(nz, nx, ny)`` grains.
       solid: bool solid cells of that shape, or ``None`` for a scene
         without any (then no wall term is traced).
-      mu_grain, mu_floor: friction coefficients, traced scalars.
-      mu_wall: grain-wall coefficient; ignored (not traced) when ``solid`` is
+      mu_grain, mu_floor: friction coefficients, traced scalars, or one per
+        cell of ``occ``'s shape (dynamic friction: each grain's own, the
+        dynamic coefficient where it is in motion).
+      mu_wall: grain-wall coefficient, a scalar or one per cell; ignored (not traced) when ``solid`` is
         ``None``.
       weight: 2D only: ``(W_n, W_h)`` weight components of one grain,
         ``(cos, sin)`` of the tilt angle; ``None`` for a level floor.

@@ -22,11 +22,13 @@ from jaxca.engine import packed
 from jaxca.engine.devices import check_devices, member_sharding, place
 from jaxca.engine.ensemble import BACKENDS, Result, ensemble_keys, simulate, trajectory
 from jaxca.engine.params import check_int, resolve_params
-from jaxca.engine.settle import dense_runner, run_chunks, settle_loop, settled_members, start_carry
+from jaxca.engine.settle import (dense_runner, lattice_occ, run_chunks, settle_loop, settled_members, start_carry,
+                                 start_lattice)
 from jaxca.engine.step import PRIO_BITS, State, accept, bit_field, bit_layout, commit, make_step, step_bits
 
 __all__ = [
     "BACKENDS", "PRIO_BITS", "Result", "State", "accept", "bit_field", "bit_layout", "check_devices", "check_int",
     "commit", "dense_runner", "ensemble_keys", "make_step", "member_sharding", "packed", "place", "resolve_params",
-    "run_chunks", "settle_loop", "settled_members", "simulate", "start_carry", "step_bits", "trajectory",
+    "lattice_occ", "run_chunks", "settle_loop", "settled_members", "simulate", "start_carry", "start_lattice",
+    "step_bits", "trajectory",
 ]

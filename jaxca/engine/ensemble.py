@@ -23,7 +23,8 @@ import numpy as np
 from jaxca.engine import memory, packed
 from jaxca.engine.devices import place
 from jaxca.engine.params import check_int, resolve_params
-from jaxca.engine.settle import dense_runner, run_chunks, run_to_rest, settled_members, start_carry
+from jaxca.engine.settle import (dense_runner, lattice_occ, run_chunks, run_to_rest, settled_members, start_carry,
+                                 start_lattice)
 from jaxca.engine.step import check_shape
 from jaxca.rules.base import Rule
 from jaxca.scenes import Scene
@@ -86,6 +87,7 @@ def simulate(
     keys=None,
     params: Optional[Mapping] = None,
     init=None,
+    moving=None,
     max_steps: int = 2000,
     chunk: int = 256,
     progress: bool = False,
@@ -106,6 +108,10 @@ def simulate(
       params: traced parameters, each a scalar or a ``(B,)`` array (a sweep).
       init: optional bool ``(B, *shape)`` or ``shape`` initial grains
         (default ``scene.init``).
+      moving: optional bool like ``init``: the grains in motion at the start
+        (every one of them a grain), for a rule that tracks motion (dynamic
+        friction, :attr:`jaxca.rules.Rule.tracks_motion`); default: every
+        grain at rest.
       max_steps: step cap (>= 0).
       chunk: steps per compiled call; progress is printed between chunks.
       progress: print progress to stderr.
@@ -164,6 +170,7 @@ def simulate(
     chunkable = backend == "dense" and not stop_at_edge and getattr(rule, "decide", "threshold") != "random"
     memory.check_fits(scene.shape, rule, n, backend, what=f"an ensemble of {n:,} members", chunked=chunkable)
     occ0 = _check_init(scene, init, n)
+    moving0 = _check_moving(rule, moving, occ0)
     p = resolve_params(scene, rule, params, n)
 
     t0 = time.perf_counter()
@@ -180,11 +187,11 @@ def simulate(
         parts = []
         for a in range(0, n, size):  # members are independent: a chunk runs exactly as it would in one run
             b = min(a + size, n)
-            leaves, tree = jax.tree.flatten(p)
-            occ, keys_, *pp = place([occ0[a:b], keys[a:b]] + [v[a:b] for v in leaves], b - a, devices)
-            p_ = jax.tree.unflatten(tree, pp)
-            occ, t, last_move, edge_hit, _ = run_to_rest(scene, rule, stop_at_edge, occ, keys_, p_, max_steps,
-                                                         chunk, progress, crop)
+            leaves, tree = jax.tree.flatten((occ0[a:b], None if moving0 is None else moving0[a:b], p))
+            keys_, *placed = place([keys[a:b]] + [v[a:b] for v in leaves], b - a, devices)
+            occ, mov, p_ = jax.tree.unflatten(tree, placed)
+            occ, t, last_move, edge_hit, _ = run_to_rest(scene, rule, stop_at_edge, start_lattice(rule, occ, mov),
+                                                         keys_, p_, max_steps, chunk, progress, crop)
             parts.append((occ[:b - a], int(t), np.asarray(last_move)[:b - a], np.asarray(edge_hit)[:b - a]))
         occ = np.concatenate([q[0] for q in parts])
         steps = max(q[1] for q in parts)
@@ -246,6 +253,24 @@ def _check_init(scene: Scene, init, n: int) -> np.ndarray:
     return occ0
 
 
+def _check_moving(rule, moving, occ0):
+    """``moving`` as bool like ``occ0`` (``None`` stays ``None``), or a ``ValueError``."""
+    if moving is None:
+        return None
+    if not rule.tracks_motion:
+        raise ValueError(f"moving applies to rules that track motion (dynamic friction); {rule.name!r} does not")
+    m = np.asarray(moving)
+    if m.dtype != bool:
+        raise ValueError(f"moving must be a bool array, got dtype {m.dtype}")
+    if m.shape == occ0.shape[1:]:
+        m = np.broadcast_to(m, occ0.shape)
+    if m.shape != occ0.shape:
+        raise ValueError(f"moving must have shape {occ0.shape[1:]} or {occ0.shape}, got {m.shape}")
+    if np.any(m & ~occ0):
+        raise ValueError("moving marks cells that hold no grain")
+    return m
+
+
 def trajectory(scene: Scene, rule: Rule, *, seed: int = 0, member: int = 0, params: Optional[Mapping] = None,
                max_steps: int = 2000, every: int = 1) -> list:
     """The states of one ensemble member, step by step, until it has settled (dense backend).
@@ -269,17 +294,17 @@ def trajectory(scene: Scene, rule: Rule, *, seed: int = 0, member: int = 0, para
     run = dense_runner(scene, rule)
     frames = [np.asarray(scene.init)]
 
-    def chunk_run(occ, t, last_move, edge_hit, stop):
-        return run(occ, keys, p, t, last_move, edge_hit, stop)
+    def chunk_run(lattice, t, last_move, edge_hit, stop):
+        return run(lattice, keys, p, t, last_move, edge_hit, stop)
 
     def keep(carry):  # every chunk but the last ends at a multiple of ``every``
-        occ, t, last_move, _ = carry
+        lattice, t, last_move, _ = carry
         if int(t) % every == 0 and int(last_move[0]) == int(t) - 1:
-            frames.append(np.asarray(occ[0]))
+            frames.append(np.asarray(lattice_occ(lattice)[0]))
 
-    occ, *_ = run_chunks(chunk_run, (jnp.asarray(scene.init)[None], *start_carry(1)), max_steps, every,
-                         on_chunk=keep)
-    final = np.asarray(occ[0])
+    lattice, *_ = run_chunks(chunk_run, (start_lattice(rule, jnp.asarray(scene.init)[None]), *start_carry(1)),
+                             max_steps, every, on_chunk=keep)
+    final = np.asarray(lattice_occ(lattice)[0])
     if not np.array_equal(frames[-1], final):
         frames.append(final)
     return frames

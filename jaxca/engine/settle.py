@@ -7,8 +7,9 @@ or until its step cap.  That decision is made in one place,
 :func:`settled_members` reads the same test back per member when a run ends.
 
 The loop's carry is ``(state, t, last_move, edge_hit)``: the members'
-lattices (dense: bool ``(B, *shape)``; packed: uint32 ``(G, *shape)``), the
-int32 step count, and per member the int32 step of its last move (-1 before
+lattices (dense: bool ``(B, *shape)``, or for a rule that tracks motion the
+pair ``(occ, moving)`` of such planes, :attr:`jaxca.engine.State.moving`;
+packed: uint32 ``(G, *shape)``), the int32 step count, and per member the int32 step of its last move (-1 before
 any) and a bool "a grain reached a side edge".  A compiled chunk runner
 returns that carry plus ``active``; :func:`run_chunks` calls it on the host,
 ``chunk`` steps at a time, until it is inactive or at ``max_steps``.
@@ -98,12 +99,30 @@ def settled_members(scene: Scene, params, steps: int, last_move) -> np.ndarray:
     return (steps > 0) & (last_move < steps - 1) & done
 
 
+def lattice_occ(lattice):
+    """The grains of a dense runner's lattice state: ``occ`` itself, or the first of ``(occ, moving)``."""
+    return lattice[0] if isinstance(lattice, tuple) else lattice
+
+
+def start_lattice(rule: Rule, occ, moving=None):
+    """A dense runner's lattice state for ``occ`` bool ``(B, *shape)``: ``occ``, or ``(occ, moving)``.
+
+    For a rule that tracks motion the second plane is ``moving`` (default:
+    every grain at rest); for every other rule ``moving`` must be ``None``.
+    """
+    if not rule.tracks_motion:
+        return occ
+    return occ, jnp.zeros_like(occ) if moving is None else moving
+
+
 def dense_runner(scene: Scene, rule: Rule, stop_at_edge: bool = False):
     """Jitted chunk runner of the dense backend for (scene, rule); everything traced is an argument.
 
-    ``run(occ, keys, params, t, last_move, edge_hit, t_stop)`` with ``occ``
-    bool ``(B, *shape)``, ``keys`` ``(B,)``, each param float32 ``(B,)``;
-    returns the carry and ``active`` (see :func:`settle_loop`).  One
+    ``run(lattice, keys, params, t, last_move, edge_hit, t_stop)`` with
+    ``lattice`` bool ``(B, *shape)`` (or ``(occ, moving)``, two such planes,
+    for a rule that tracks motion: :func:`start_lattice`), ``keys``
+    ``(B,)``, each param float32 ``(B,)``; returns the carry and ``active``
+    (see :func:`settle_loop`).  One
     compiled runner per ``(scene, rule, stop_at_edge)``, however the flag is
     passed (the cache key is normalised here).
     """
@@ -116,16 +135,23 @@ def _cached_dense_runner(scene: Scene, rule: Rule, stop_at_edge: bool):
     done_fn = scene.schedule_done()
     edge = jnp.asarray(side_edge_mask(scene.shape) & ~scene.solid)
     spatial = tuple(range(1, scene.ndim + 1))
-    vstep = jax.vmap(step, in_axes=(State(0, None), 0, 0))
+    motion = rule.tracks_motion
+    vstep = jax.vmap(step, in_axes=(State(0, None, 0 if motion else None), 0, 0))
 
-    def run(occ, keys, params, t, last_move, edge_hit, t_stop):
+    def run(lattice, keys, params, t, last_move, edge_hit, t_stop):
         schedule = None
         if done_fn is not None:
             schedule = lambda t: ~jnp.all(jax.vmap(done_fn, in_axes=(None, 0))(t, params))  # noqa: E731
-        loop = settle_loop(lambda occ, t: vstep(State(occ, t), keys, params).occ,
-                           lambda new, old: jnp.any(new != old, axis=spatial),
-                           lambda new: jnp.any(new & edge, axis=spatial), schedule, stop_at_edge)
-        return loop(occ, t, last_move, edge_hit, t_stop)
+
+        def advance(lat, t):
+            if motion:
+                new = vstep(State(lat[0], t, lat[1]), keys, params)
+                return new.occ, new.moving
+            return vstep(State(lat, t), keys, params).occ
+
+        loop = settle_loop(advance, lambda new, old: jnp.any(lattice_occ(new) != lattice_occ(old), axis=spatial),
+                           lambda new: jnp.any(lattice_occ(new) & edge, axis=spatial), schedule, stop_at_edge)
+        return loop(lattice, t, last_move, edge_hit, t_stop)
 
     return jax.jit(run)
 
@@ -190,16 +216,17 @@ def _height(occ) -> int:
     return int(np.nonzero(rows)[0].max()) + 1 if rows.any() else 0
 
 
-def run_to_rest(scene: Scene, rule: Rule, stop_at_edge, occ, keys, params, max_steps, chunk,
+def run_to_rest(scene: Scene, rule: Rule, stop_at_edge, lattice, keys, params, max_steps, chunk,
                 progress=False, crop=True):
     """Run a placed dense ensemble to rest: ``(occ, t, last_move, edge_hit, heights)``, ``occ`` as numpy.
 
     The dense runner of ``scene`` in calls of ``chunk`` steps (module
     docstring), dropping the empty top layers as the grains sink when
     ``crop`` and :func:`next_rung` allow (then it looks every
-    ``CROP_EVERY`` steps).  ``occ`` bool ``(B, *scene.shape)`` and
-    ``keys``, ``params`` ``(B,)`` placed on the devices; the returned
-    ``occ`` has the full height again.  ``heights`` lists the layer counts
+    ``CROP_EVERY`` steps).  ``lattice`` bool ``(B, *scene.shape)`` (or
+    ``(occ, moving)``, :func:`start_lattice`) and ``keys``, ``params``
+    ``(B,)`` placed on the devices; the returned ``occ`` has the full
+    height again.  ``heights`` lists the layer counts
     run, the full height first.  The result is the uncropped run's bit for
     bit (``tests/test_crop.py``).
     """
@@ -208,7 +235,7 @@ def run_to_rest(scene: Scene, rule: Rule, stop_at_edge, occ, keys, params, max_s
     heights = [full]
     part, rung = scene, next_rung(scene, keys) if crop else 0
     run = dense_runner(scene, rule, stop_at_edge)
-    carry = tuple(commit_like((occ, *start_carry(occ.shape[0])), occ))  # one compilation for every call
+    carry = _committed((lattice, *start_carry(lattice_occ(lattice).shape[0])))
     active = True
     while active and int(carry[1]) < max_steps:
         stop = min(int(carry[1]) + (min(chunk, CROP_EVERY) if rung else chunk), int(max_steps))
@@ -216,18 +243,29 @@ def run_to_rest(scene: Scene, rule: Rule, stop_at_edge, occ, keys, params, max_s
         active = bool(active)
         if progress:
             _show_progress(carry, max_steps, active)
-        if rung and active and _height(carry[0]) <= rung and (done_fn is None or bool(np.all(np.asarray(
+        if rung and active and _height(lattice_occ(carry[0])) <= rung and (done_fn is None or bool(np.all(np.asarray(
                 jax.vmap(done_fn, in_axes=(None, 0))(carry[1], params))))):
             part = scene.lower(rung)
             heights.append(rung)
-            carry[0] = carry[0][:, :rung]
+            carry[0] = jax.tree.map(lambda a: a[:, :rung], carry[0])
             run, rung = dense_runner(part, rule, stop_at_edge), next_rung(part, keys)
     if progress:
         print(file=sys.stderr)
-    occ = np.asarray(jax.block_until_ready(carry[0]))
+    occ = np.asarray(jax.block_until_ready(lattice_occ(carry[0])))
     if occ.shape[1] < full:
         occ = np.concatenate([occ, np.zeros((occ.shape[0], full - occ.shape[1]) + occ.shape[2:], bool)], axis=1)
     return (occ, *carry[1:], heights)
+
+
+def _committed(carry):
+    """A runner's carry committed to its lattice's devices (:func:`jaxca.engine.devices.commit_like`).
+
+    The first chunk's step count and flags are made fresh, later chunks get
+    the previous call's outputs: committing both alike keeps one compilation
+    for every call.  The lattice may be a pair of planes (:func:`start_lattice`).
+    """
+    leaves, tree = jax.tree.flatten(carry)
+    return tuple(jax.tree.unflatten(tree, commit_like(leaves, lattice_occ(carry[0]))))
 
 
 def _show_progress(carry, max_steps, active):
@@ -243,7 +281,7 @@ def run_chunks(run, carry, max_steps, chunk, progress=False, on_chunk=None):
     after every call (:func:`jaxca.engine.trajectory` takes its frames
     there).  With ``progress`` the step count is printed to stderr.
     """
-    carry = tuple(commit_like(carry, carry[0]))  # one compilation for the first and later chunks
+    carry = _committed(carry)
     active = True
     while active and int(carry[1]) < max_steps:
         stop = min(int(carry[1]) + chunk, int(max_steps))

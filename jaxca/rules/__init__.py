@@ -18,7 +18,8 @@ Every rule exposes
   above the floor can travel sideways, or ``None`` if unbounded.
 """
 from jaxca.rules.base import Rule
-from jaxca.rules.friction import FRICTION, FRICTION3D, FRICTION3D_DISORDER, FRICTION_DISORDER, with_disorder
+from jaxca.rules.friction import (FRICTION, FRICTION3D, FRICTION3D_DISORDER, FRICTION_DISORDER, threshold_rule,
+                                  with_disorder, with_dynamic)
 from jaxca.rules.moore import MOORE
 from jaxca.rules.moore3d import MOORE3D
 from jaxca.rules.neumann import NEUMANN
@@ -35,4 +36,4 @@ def get_rule(name: str) -> Rule:
 
 
 __all__ = ["FRICTION", "FRICTION3D", "FRICTION3D_DISORDER", "FRICTION_DISORDER", "Rule", "MOORE", "MOORE3D",
-           "NEUMANN", "RULES", "get_rule", "with_disorder"]
+           "NEUMANN", "RULES", "get_rule", "threshold_rule", "with_disorder", "with_dynamic"]

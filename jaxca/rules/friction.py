@@ -71,6 +71,7 @@ error).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -78,7 +79,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.coefficients import Friction
+from jaxca.coefficients import COEFFICIENTS, DYNAMIC, Friction
 from jaxca.forces import PUSH_K, directions, force_pass, offset
 from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x, shift_x
 from jaxca.rules.base import Rule, materialise
@@ -247,6 +248,14 @@ class FrictionRule(Rule):
         site's base-contact mu by :func:`disorder_factor`, a mean-1
         log-normal drawn once per member and site from the member's key.
         At sigma = 0 the rule is the one without disorder, bit for bit.
+      dynamic: dynamic friction (docs/friction-model.md section 13): a
+        grain in motion (it arrived in its cell in the previous step,
+        ``Context.moving``) is held by the dynamic coefficients
+        ``Friction.mu_*_dynamic`` of its contacts, a grain at rest by the
+        static ones; the disorder factor of a site scales both alike.  The
+        state then carries the ``moving`` plane.  With every dynamic
+        coefficient equal to its static one the rule is the static rule,
+        bit for bit.
     """
 
     gravity: Rule = MOORE
@@ -254,6 +263,7 @@ class FrictionRule(Rule):
     push_k: float = PUSH_K
     step_thrust: bool = True
     disordered: bool = False
+    dynamic: bool = False
 
     @classmethod
     def build(cls, name, gravity, decide="threshold", **fields):
@@ -269,6 +279,8 @@ class FrictionRule(Rule):
             raise ValueError(f"decide must be one of {DECISIONS}, got {self.decide!r}")
         if self.ndim != self.gravity.ndim or self.moves[:self.first_slide - 1] != self.gravity.moves:
             raise ValueError(f"rule {self.name!r}: moves and ndim must extend its gravity rule's (use build)")
+        if (self.disordered or self.dynamic) and self.decide != "threshold":
+            raise ValueError(f"rule {self.name!r}: disorder and dynamic friction are built on the threshold rule")
 
     @property
     def axes(self):
@@ -287,6 +299,10 @@ class FrictionRule(Rule):
     @property
     def site_bits(self):
         return self.disordered
+
+    @property
+    def tracks_motion(self):
+        return self.dynamic
 
     @property
     def param_names(self):
@@ -310,7 +326,15 @@ class FrictionRule(Rule):
         if not self.disordered and np.any(np.asarray(value.sigma) != 0):
             raise ValueError(f"sigma > 0 needs the disordered rule (jaxca.rules.with_disorder({self.name!r}));"
                              f" the {self.name!r} rule has no friction disorder")
-        return value
+        if self.dynamic:
+            return value.resolved()
+        full = value.resolved()
+        for s, d in zip(COEFFICIENTS, DYNAMIC):
+            if np.any(np.asarray(getattr(full, d)) != np.asarray(getattr(full, s))):
+                raise ValueError(f"a {d} below {s} needs the rule with dynamic friction"
+                                 f" (jaxca.rules.with_dynamic({self.name!r})); the {self.name!r} rule has static"
+                                 " friction only")
+        return dataclasses.replace(value, **{d: None for d in DYNAMIC})  # nothing of them traced
 
     def forces(self, ctx):
         p = ctx.params
@@ -321,9 +345,14 @@ class FrictionRule(Rule):
             th = jnp.deg2rad(p["tilt_deg"])
             weight = (jnp.cos(th), jnp.sin(th))
         fr = p["friction"]
+        mu_grain, mu_floor, mu_wall = fr.mu_grain, fr.mu_floor, fr.mu_wall
+        if self.dynamic:  # each grain's own coefficients: dynamic where it is in motion
+            mu_grain, mu_floor, mu_wall = (jnp.where(ctx.moving, d, s) for s, d in (
+                (fr.mu_grain, fr.mu_grain_dynamic), (fr.mu_floor, fr.mu_floor_dynamic),
+                (fr.mu_wall, fr.mu_wall_dynamic)))
         f = force_pass(
-            ctx.occ, ctx.solid, fr.mu_grain, fr.mu_floor,
-            fr.mu_wall if ctx.solid is not None else None,
+            ctx.occ, ctx.solid, mu_grain, mu_floor,
+            mu_wall if ctx.solid is not None else None,
             weight=weight, glued=ctx.glued, k=self.push_k,
             mu_factor=disorder_factor(ctx.site, fr.sigma) if self.disordered else None,
         )
@@ -549,14 +578,39 @@ FRICTION3D_DISORDER = FrictionRule.build("friction3d-disorder", MOORE3D, disorde
 """:data:`FRICTION3D` with quenched friction disorder, of width ``Friction.sigma`` (traced)."""
 
 
+@functools.lru_cache(maxsize=None)
+def threshold_rule(ndim: int, disordered: bool = False, dynamic: bool = False) -> FrictionRule:
+    """The threshold friction rule (Eq. 1) of a lattice dimension, with or without disorder and dynamic friction.
+
+    One object per combination (so one compiled runner each): ``FRICTION``,
+    ``FRICTION_DISORDER``, ``FRICTION3D``, ``FRICTION3D_DISORDER``, and their
+    dynamic forms, named with a ``-dynamic`` suffix (``friction-dynamic``,
+    ``friction3d-disorder-dynamic``).
+    """
+    if ndim not in (2, 3):
+        raise ValueError(f"the friction rule is 2D or 3D, got ndim {ndim!r}")
+    plain = {(2, False): FRICTION, (2, True): FRICTION_DISORDER, (3, False): FRICTION3D,
+             (3, True): FRICTION3D_DISORDER}[ndim, bool(disordered)]
+    if not dynamic:
+        return plain
+    return FrictionRule.build(plain.name + "-dynamic", plain.gravity, disordered=plain.disordered, dynamic=True)
+
+
+def _threshold_form(rule: Rule, what: str) -> FrictionRule:
+    if not isinstance(rule, FrictionRule):
+        raise ValueError(f"{what} applies to the friction rules, not to {rule.name!r}")
+    if rule.decide != "threshold":
+        raise ValueError(f"{what} is built on the threshold rules, not on {rule.name!r}")
+    return rule
+
 
 def with_disorder(rule: Rule) -> FrictionRule:
     """The quenched-disorder form of a friction rule (``FRICTION`` -> ``FRICTION_DISORDER``); ``ValueError`` otherwise."""
-    if not isinstance(rule, FrictionRule):
-        raise ValueError(f"friction disorder applies to the friction rules, not to {rule.name!r}")
-    if rule.disordered:
-        return rule
-    if rule.decide != "threshold":
-        raise ValueError(f"friction disorder is built on the threshold rules, not on {rule.name!r}")
-    return FRICTION3D_DISORDER if rule.ndim == 3 else FRICTION_DISORDER
+    rule = _threshold_form(rule, "friction disorder")
+    return threshold_rule(rule.ndim, True, rule.dynamic)
 
+
+def with_dynamic(rule: Rule) -> FrictionRule:
+    """The dynamic-friction form of a threshold friction rule (``FRICTION`` -> ``friction-dynamic``)."""
+    rule = _threshold_form(rule, "dynamic friction")
+    return threshold_rule(rule.ndim, rule.disordered, True)
