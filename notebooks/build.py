@@ -142,13 +142,13 @@ plt.show()'''),
 ## The tilt test (Section 3.2)
 
 The paper measured mu from the angle at which rice starts to slide on a tilted
-plane. `jaxca.tilt.onset_angle` tilts a layer of grains on the CA and reports the
+plane. `jaxca.tilt.tilt_angles` tilts a layer of grains on the CA and reports the
 angle of the first slide, against atan(mu)."""),
     code('''
-from jaxca.tilt import onset_angle
+from jaxca.tilt import tilt_angles
 
 for mu in (0.43, 0.9):
-    out = onset_angle(FRICTION, Friction(mu_floor=mu), substrate="floor")
+    out = tilt_angles(FRICTION, Friction(mu_floor=mu), substrate="floor")
     print(f"mu_floor {mu}: onset {out['onset_deg']:.2f} deg, atan(mu) {out['atan_mu_deg']:.2f} deg")'''),
     md("""
 ## Crest against mu

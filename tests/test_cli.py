@@ -88,7 +88,7 @@ def test_friction_and_tilt_cli(capsys):
                    "--mu-grain", "0.9", "--mu-floor", "0.43")
     assert out["rule"] == "friction" and out["mass_conserved"] and out["params"]["mu_floor"] == pytest.approx(0.43)
     out = run_json(capsys, "--rule", "friction", "--scene", "tilt", "--mu-floor", "0.6")
-    assert abs(out["onset_angle_deg"] - out["atan_mu_deg"]) <= out["resolution_deg"] + 1e-4
+    assert abs(out["onset_deg"] - out["atan_mu_deg"]) <= out["resolution_deg"] + 1e-4
 
 
 def test_sweep_cli(capsys, tmp_path):

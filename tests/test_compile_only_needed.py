@@ -58,7 +58,7 @@ def test_scene_without_walls_compiles_no_wall_terms():
     assert _count(_step_jaxpr(OPEN, MOORE)) < _count(_step_jaxpr(scenes.hourglass(), MOORE))
     # mu_wall is an input of the open scene's step that no equation reads.
     closed = _step_jaxpr(OPEN, FRICTION, MU)
-    names = FIELDS  # the step's last inputs: the Friction's fields, in order
+    names = [n for n in FIELDS if getattr(MU["friction"], n) is not None]  # the step's last inputs, in order
     mu_wall_var = closed.jaxpr.invars[-len(names) + names.index("mu_wall")]
     used = {id(v) for e in _walk(closed.jaxpr) for v in e.invars}
     assert id(mu_wall_var) not in used

@@ -8,7 +8,7 @@ from jaxca import Friction, engine, forces, metrics, scenes
 from jaxca.engine import ensemble_keys, simulate
 from jaxca.rules import FRICTION, MOORE
 from jaxca.sweeps import monotone_violations, sweep
-from jaxca.tilt import onset_angle
+from jaxca.tilt import tilt_angles
 
 force_pass = jax.jit(forces.force_pass, static_argnames=("k",))
 
@@ -164,7 +164,7 @@ def test_bad_mu_raises_value_error(name, bad):
 @pytest.mark.parametrize("substrate", ["floor", "grain"])
 def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
     friction = Friction(**{"mu_floor" if substrate == "floor" else "mu_grain": mu})
-    out = onset_angle(FRICTION, friction, substrate=substrate)
+    out = tilt_angles(FRICTION, friction, substrate=substrate)
     assert out["onset_deg"] is not None
     assert abs(out["onset_deg"] - np.degrees(np.arctan(mu))) <= out["resolution_deg"] + 1e-4
 
@@ -172,7 +172,7 @@ def test_tilt_onset_single_layer_is_atan_mu(mu, substrate):
 @pytest.mark.slow  # 13 s (the default tier's budget); the single-layer onset tests stay
 def test_tilt_onset_rises_with_mu_for_thick_layers():
     """Base sliding of a thick block; mu_grain is large so its 45-degree ends hold."""
-    onsets = [onset_angle(FRICTION, Friction(1e3, m, 0.43), layers=2)["onset_deg"]
+    onsets = [tilt_angles(FRICTION, Friction(1e3, m, 0.43), layers=2)["onset_deg"]
               for m in (0.43, 0.6, 0.9)]
     assert onsets[0] < onsets[1] < onsets[2]
 
@@ -181,8 +181,8 @@ def test_tilt_onset_rises_with_mu_for_thick_layers():
 @pytest.mark.parametrize("layers", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_a_45_degree_step_holds_iff_mu_grain_reaches_tan_45(layers):
     """Eq. 1 on a step: the block's 45-degree ends slide on the level iff mu_grain < tan(45 deg) = 1."""
-    assert onset_angle(FRICTION, Friction(0.95, 1e3, 0.43), layers=layers)["onset_deg"] == 0.0
-    assert onset_angle(FRICTION, Friction(1.05, 1e3, 0.43), layers=layers)["onset_deg"] > 0.0
+    assert tilt_angles(FRICTION, Friction(0.95, 1e3, 0.43), layers=layers)["onset_deg"] == 0.0
+    assert tilt_angles(FRICTION, Friction(1.05, 1e3, 0.43), layers=layers)["onset_deg"] > 0.0
 
 
 def _context(scene, occ, params, key=jax.random.key(0)):

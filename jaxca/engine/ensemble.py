@@ -187,7 +187,7 @@ def simulate(
         parts = []
         for a in range(0, n, size):  # members are independent: a chunk runs exactly as it would in one run
             b = min(a + size, n)
-            leaves, tree = jax.tree.flatten((occ0[a:b], None if moving0 is None else moving0[a:b], p))
+            leaves, tree = jax.tree.flatten((occ0, moving0, p))
             keys_, *placed = place([keys[a:b]] + [v[a:b] for v in leaves], b - a, devices)
             occ, mov, p_ = jax.tree.unflatten(tree, placed)
             occ, t, last_move, edge_hit, _ = run_to_rest(scene, rule, stop_at_edge, start_lattice(rule, occ, mov),
