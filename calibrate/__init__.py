@@ -8,13 +8,13 @@
   along exact paths (:mod:`~calibrate.estimators.pathwise`), score-function
   (:mod:`~calibrate.estimators.score`) and coupled paths
   (:mod:`~calibrate.estimators.coupled`);
-* :mod:`calibrate.fit` -- the fits: newton (the main job: Gauss-Newton on
-  the exact disordered CA, with the one-cell range of mu from
-  :mod:`calibrate.fit.uncertainty`), relaxed, score, grid and CMA-ES, each
-  validated on the exact CA; their loops in
-  :mod:`calibrate.fit.loops` (optax for the gradient methods, ask/tell for the
-  others), their result in :mod:`calibrate.fit.result`, their figures in
-  :mod:`calibrate.plots`;
+* :mod:`calibrate.fit` -- the fits: a problem (:mod:`calibrate.fit.problem`),
+  a solver per method -- newton (the main job: Gauss-Newton on the exact
+  disordered CA, with the one-cell range of mu from
+  :mod:`calibrate.fit.uncertainty`), grid, CMA-ES, and Adam on the relaxed
+  or score gradient -- and one driver (:mod:`calibrate.fit.driver`) that
+  validates every fit on the exact CA; their result in
+  :mod:`calibrate.fit.result`, their figures in :mod:`calibrate.plots`;
 * :mod:`calibrate.estimators.gradcheck`, :mod:`calibrate.landscape` -- every estimator
   against exact finite differences of the disordered CA, and the exact loss over a grid of mu;
 * :mod:`calibrate.report`, :mod:`calibrate.stability` -- error against run

@@ -5,12 +5,13 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import fields
 
 import numpy as np
 
 from calibrate import bench, landscape
 from calibrate.judge import crest_at, default_scene, rule_for, small_scene
-from calibrate.fit import DISORDER, cma_fit, grid_fit, newton_fit, reachability_warning, relaxed_fit, score_fit
+from calibrate.fit import CONFIGS, SettingError, reachability_warning, setup, solve
 from calibrate.fit.uncertainty import range_text
 from calibrate.estimators.gradcheck import check_settings, estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
@@ -20,7 +21,7 @@ from jaxca.cli_common import OneLineParser, add_report_flags, report_job, run_ma
 from jaxca.engine.memory import check_fits
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
-from jaxca.coefficients import Friction, check_field
+from jaxca.coefficients import Friction
 
 
 def _common_flags(sp, out_help):
@@ -31,6 +32,13 @@ def _common_flags(sp, out_help):
     sp.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
+class _FitHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default after its help, except where it is ``None`` (the help then says it per method)."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
 def build_parser():
     p = OneLineParser(prog="python -m calibrate", description="Calibrate the friction CA against a measured crest.",
                       epilog="Each command has its own --help with every option, its units and its default. Crest"
@@ -38,7 +46,7 @@ def build_parser():
                       " weights.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     f = sub.add_parser("fit", help="fit mu to a crest; the fitted mu is checked on the exact CA",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_FitHelp)
     f.add_argument("--target-width-mm", type=float, default=CREST_MM[0], help="crest width to match (Table 3)")
     f.add_argument("--target-height-mm", type=float, default=CREST_MM[1], help="crest height to match (Table 3)")
     f.add_argument("--width-weight", type=float, default=1.0, help="loss weight of the width error")
@@ -56,41 +64,14 @@ def build_parser():
     f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
     f.add_argument("--start-mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="starting mu_grain (Table 4)")
     f.add_argument("--start-mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="starting mu_floor (Table 4)")
-    f.add_argument("--points", type=int, default=None, help="grid: points per coefficient per round (default 7;"
-                   " 5 with --dim 3)")
-    f.add_argument("--popsize", type=int, default=None, help="cma: candidates per generation (default 8)")
-    f.add_argument("--sigma", type=float, default=None, help="cma: initial step size in sigmoid-bounded units"
-                   " (default 1)")
-    f.add_argument("--disorder", type=float, default=None, metavar="SIGMA",
-                   help="newton, grid, cma: fit the exact CA with quenched friction disorder of width SIGMA (each"
-                        " site's mu times exp(SIGMA xi - SIGMA^2/2)), fixed during the fit; not the CMA-ES step"
-                        f" size, which is --sigma (default: {DISORDER:g} for newton, none -- the paper's rule -- for"
-                        " grid and cma)")
-    f.add_argument("--fd-step", type=float, default=None, help="newton: finite-difference step in mu (forward steps"
-                   " while far, central differences of this half width near the fit; default 0.05)")
-    f.add_argument("--max-step", type=float, default=None, help="newton: trust region, the largest change of a"
-                   " coefficient per iteration (default 0.4)")
-    f.add_argument("--iters", type=int, default=None, help="Gauss-Newton steps (newton, default 8), Adam steps"
-                   " (relaxed, default 20; score, default 10),"
-                   " refinement rounds (grid, default 3) or generations (cma, default 8)")
-    f.add_argument("--lr", type=float, default=None, help="relaxed, score: Adam learning rate (sigmoid-bounded"
-                   " units; default 0.1)")
-    f.add_argument("--tau-start", type=float, default=None, help="relaxed, score: initial temperature in grain"
-                   " weights (default 0.5 relaxed, 0.05 score)")
-    f.add_argument("--tau-end", type=float, default=None, help="relaxed, score: final temperature, geometric"
-                   " annealing (default 0.5 relaxed, 0.01 score)")
-    f.add_argument("--residual", choices=("exact", "relaxed"), default=None,
-                   help="relaxed: take the loss residual from the exact CA (default) or from the relaxed crest")
-    f.add_argument("--steps", type=int, default=None, help="relaxed, score: fixed horizon of every run (default 150)")
-    f.add_argument("--resume", action="store_true", help="relaxed, score: continue from --out DIR/checkpoint.npz")
+    for dest, (flag, kind, what) in SETTINGS.items():
+        f.add_argument(flag, dest=dest, default=None, help=f"{_readers_text(dest)}: {what} ({_defaults_text(dest)})",
+                       **kind)
+    f.add_argument("--resume", action="store_true", help=f"{', '.join(CHECKPOINTED)}: continue from --out"
+                   " DIR/checkpoint.npz")
     f.add_argument("--force", action="store_true", help="replace the fit already in --out DIR (its fit.json,"
                    " fit.png and checkpoint are removed first); without it such a folder is refused")
-    f.add_argument("--seeds", type=int, default=None, help="ensemble size per evaluation during the search (newton's"
-                   " points, exact checks of relaxed, members of score, grid points, cma candidates); 2D: 16"
-                   " (newton) or 32; 3D: 8 (newton, score) or 2 (grid, cma)")
-    f.add_argument("--validate-seeds", type=int, default=None, help="ensemble size of the final exact check"
-                   " (default 256; 64 with --dim 3)")
-    _common_flags(f, "folder for fit.json, fit.png and the checkpoint")
+    _common_flags(f, "folder for fit.json, fit.png and the checkpoint (default: none, nothing is written)")
     gc = sub.add_parser("gradcheck", help="every gradient estimator against exact finite differences of the"
                         " disordered CA", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     gc.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2: the calibration scene on a 3 x 3 grid;"
@@ -240,43 +221,93 @@ def run_gradcheck(args) -> dict:
     return out
 
 
-def _tau(args, start, end):
-    """(tau_start, tau_end) from the flags; ``end=None`` means "the same as the start"."""
-    t0 = start if args.tau_start is None else args.tau_start
-    t1 = (t0 if end is None else end) if args.tau_end is None else args.tau_end
-    return (t0, t1)
+SETTINGS = {
+    "iters": ("--iters", {"type": int}, "Gauss-Newton steps, Adam steps, refinement rounds (grid) or generations"
+              " (cma)"),
+    "seeds": ("--seeds", {"type": int}, "ensemble size per evaluation during the search (newton's points, exact"
+              " checks of relaxed, members of score, grid points, cma candidates)"),
+    "validate_seeds": ("--validate-seeds", {"type": int}, "ensemble size of the final exact check"),
+    "sigma": ("--disorder", {"type": float, "metavar": "SIGMA"}, "fit the exact CA with quenched friction disorder"
+              " of width SIGMA (each site's mu times exp(SIGMA xi - SIGMA^2/2)), fixed during the fit; not the CMA-ES"
+              " step size, which is --cma-step"),
+    "fd_step": ("--fd-step", {"type": float}, "finite-difference step in mu (forward steps while far, central"
+                " differences of this half width near the fit)"),
+    "max_step": ("--max-step", {"type": float}, "trust region, the largest change of a coefficient per iteration"),
+    "points": ("--points", {"type": int}, "points per coefficient per round"),
+    "popsize": ("--popsize", {"type": int}, "candidates per generation"),
+    "cma_step": ("--cma-step", {"type": float}, "initial CMA-ES step size in sigmoid-bounded units"),
+    "lr": ("--lr", {"type": float}, "Adam learning rate (sigmoid-bounded units)"),
+    "tau_start": ("--tau-start", {"type": float}, "initial temperature in grain weights"),
+    "tau_end": ("--tau-end", {"type": float}, "final temperature, geometric annealing"),
+    "residual": ("--residual", {"choices": ("exact", "relaxed")}, "take the loss residual from the exact CA or from"
+                 " the relaxed crest"),
+    "steps": ("--steps", {"type": int}, "fixed horizon of every run"),
+}
+"""The fit's options that set a method's config (:mod:`calibrate.fit.config`): dest -> (flag, argparse keywords,
+help).  Their defaults are the configs' (with ``DIMS`` for the scene's dimension), filled in by
+:func:`fill_dim_defaults`; an option a method's config does not read is refused with that method."""
+
+CHECKPOINTED = tuple(m for m, c in CONFIGS.items() if c.CHECKPOINTS)
+"""The methods that keep a checkpoint in --out and resume from it."""
 
 
-DIM_DEFAULTS = {2: {"points": 7, "seeds": {"newton": 16, None: 32}, "validate_seeds": 256},
-                3: {"points": 5, "seeds": {"score": 8, "newton": 8, None: 2}, "validate_seeds": 64}}
-"""Defaults that depend on --dim (a dict picks by the method, None for the others): a 3D exact run costs about
-30 times a 2D one (docs/3d/README.md); a 3D score fit's leave-one-out baseline needs a few members (about 60 s
-an iteration at 8); a 3D newton point's diameter has a sem near 0.2 mm at 8 members, a 2D width about 1 mm at 16
-(member std 3 to 6 mm)."""
+def _field(method, dest):
+    """The config field of ``method`` that option ``dest`` sets, or ``None`` if the method does not read it."""
+    cfg = CONFIGS[method]
+    name = cfg.FLAGS.get(dest, dest)
+    return name if name in {f.name for f in fields(cfg)} else None
 
-METHOD_FLAGS = {"fd_step": ("newton",), "max_step": ("newton",), "tau_start": ("relaxed", "score"),
-                "tau_end": ("relaxed", "score"), "lr": ("relaxed", "score"), "steps": ("relaxed", "score"),
-                "residual": ("relaxed",), "points": ("grid",), "popsize": ("cma",), "sigma": ("cma",)}
-"""Flags that only some methods read: refused with the others (a flag that does nothing is an error)."""
 
-METHOD_DEFAULTS = {"lr": 0.1, "steps": 150, "residual": "exact", "popsize": 8, "sigma": 1.0}
-"""What the flags of :data:`METHOD_FLAGS` default to (``points`` is in :data:`DIM_DEFAULTS`)."""
+def _readers_text(dest):
+    readers = [m for m in CONFIGS if _field(m, dest)]
+    return "every method" if len(readers) == len(CONFIGS) else ", ".join(readers)
 
-FIT_FILES = ("fit.json", "fit.png", "checkpoint.npz")
-"""What a fit writes into its --out folder."""
+
+def _defaults_text(dest):
+    """The option's defaults per method, e.g. ``newton 16 in 2D, 8 in 3D; grid 7 in 2D, 5 in 3D``."""
+    def say(v):
+        return {None: "none"}.get(v, f"{v:g}" if isinstance(v, float) else str(v))
+
+    parts = []
+    for m, cfg in CONFIGS.items():
+        name = _field(m, dest)
+        if name is None:
+            continue
+        v2, v3 = cfg.defaults(2)[name], cfg.defaults(3)[name]
+        if dest == "tau_end" and v2 is None:
+            parts.append(f"{m}: the start")
+        elif dest == "sigma" and v2 is None:
+            parts.append(f"{m}: none, the paper's rule")
+        else:
+            parts.append(f"{m} {say(v2)}" if v2 == v3 else f"{m} {say(v2)} in 2D, {say(v3)} in 3D")
+    return "default: " + "; ".join(parts)
 
 
 def fill_dim_defaults(args):
-    """Set the options left ``None`` on the command line from :data:`DIM_DEFAULTS` (in place; returns ``args``)."""
-    for name, value in METHOD_DEFAULTS.items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-    for name, value in DIM_DEFAULTS[args.dim].items():
-        if isinstance(value, dict):
-            value = value.get(args.method, value[None])
-        if getattr(args, name) is None:
-            setattr(args, name, value)
+    """Set the options of ``args.method`` left ``None`` to its config's defaults on a ``args.dim``-D scene.
+
+    In place; returns ``args``.  An option the method does not read stays ``None``.
+    """
+    defaults = CONFIGS[args.method].defaults(args.dim)
+    for dest in SETTINGS:
+        name = _field(args.method, dest)
+        if name is not None and getattr(args, dest) is None:
+            setattr(args, dest, defaults[name])
     return args
+
+
+def fit_config(args):
+    """The method's config from the filled-in options; a bad value is one line naming its flag."""
+    cfg = CONFIGS[args.method]
+    given = {_field(args.method, d): (d, getattr(args, d)) for d in SETTINGS if _field(args.method, d)}
+    try:
+        return cfg(**{name: v for name, (_, v) in given.items()})
+    except SettingError as e:
+        raise ValueError(f"{SETTINGS[given[e.field][0]][0]} {e.rule}, got {e.value}") from None
+
+
+FIT_FILES = ("fit.json", "fit.png", "checkpoint.npz")
+"""What a fit writes into its --out folder."""
 
 
 SET_ASIDE = ".replaced-"
@@ -317,55 +348,39 @@ def _settle_old(out, aside, done):
 def fit_interrupted(args):
     """What Ctrl-C leaves of a fit (the last line :func:`jaxca.cli_common.run_main` prints)."""
     ck = os.path.join(args.out, "checkpoint.npz") if getattr(args, "out", None) else None
-    if ck and args.method in ("relaxed", "score") and os.path.exists(ck):
+    if ck and args.method in CHECKPOINTED and os.path.exists(ck):
         return f"the checkpoint of the last finished iteration is {ck}; run the same command with --resume to go on"
     return None
 
 
 def run_fit(args) -> dict:
-    for name, methods in METHOD_FLAGS.items():  # before the defaults fill them in
-        if getattr(args, name) is not None and args.method not in methods:
-            raise ValueError(f"--{name.replace('_', '-')} is a {' or '.join(methods)} option; the {args.method} fit"
-                             " does not read it")
-    if args.resume and args.method not in ("relaxed", "score"):
-        raise ValueError(f"--resume applies to the relaxed and score methods, not {args.method}")
+    """The fit: every option checked and the problem and solver built before any work or any --out."""
+    for dest, (flag, _, _) in SETTINGS.items():  # before the defaults fill them in
+        if getattr(args, dest) is not None and not _field(args.method, dest):
+            readers = [m for m in CONFIGS if _field(m, dest)]
+            raise ValueError(f"{flag} is a {' or '.join(readers)} option; the {args.method} fit does not read it")
+    if args.resume and args.method not in CHECKPOINTED:
+        raise ValueError(f"--resume applies to the {' and '.join(CHECKPOINTED)} methods, not {args.method}")
     if args.force and args.resume:
         raise ValueError("--force replaces the fit in --out and --resume continues it: give one")
     if args.force and not args.out:
         raise ValueError("--force replaces the fit in --out DIR; without --out nothing is written")
+    if args.resume and not args.out:
+        raise ValueError("--resume needs --out DIR (the checkpoint lives there)")
     fill_dim_defaults(args)
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
     names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
-    if args.resume and not args.out:
-        raise ValueError("--resume needs --out DIR (the checkpoint lives there)")
-    # Every flag is checked up front, whichever method it belongs to.
-    for name, lo in (("points", 2), ("popsize", 2), ("iters", 1), ("seeds", 1), ("validate_seeds", 1), ("steps", 1)):
-        v = getattr(args, name)
-        if v is not None and v < lo:
-            raise ValueError(f"{name.replace('_', '-')} must be >= {lo}, got {v}")
-    for name in ("lr", "tau_start", "tau_end", "sigma"):
-        v = getattr(args, name)
-        if v is not None and not (np.isfinite(v) and v > 0):
-            raise ValueError(f"{name.replace('_', '-')} must be finite and > 0, got {v}")
-    for name, hi in (("fd_step", 0.2), ("max_step", 1.4)):  # 2 h fits in every coefficient's box
-        v = getattr(args, name)
-        if v is not None and not (np.isfinite(v) and 0 < v <= hi):
-            raise ValueError(f"--{name.replace('_', '-')} must be in (0, {hi:g}], got {v}")
-    if args.disorder is not None:
-        check_field("sigma", args.disorder)
-        if args.method not in ("newton", "grid", "cma"):
-            raise ValueError(f"--disorder works with --method newton, grid or cma (the exact CA); the {args.method}"
-                             " fit does not use the disordered twin yet")
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
+    problem, solver = setup(args.method, target, names, start=start, scene=scene, seed=args.seed,
+                            config=fit_config(args))
     warning = reachability_warning(target, scene)
-    n_pts = {"newton": 2 * len(names) + 1, "grid": args.points ** len(names), "cma": args.popsize}
-    biggest = max(args.seeds * n_pts.get(args.method, 1), args.validate_seeds)
+    biggest = max(solver.config.ensemble(len(names)), solver.config.validate_seeds)
     check_fits(scene.shape, rule_for(scene, True), biggest, what=f"the fit's largest ensemble ({biggest:,} members)")
     aside = _check_out_folder(args) if args.out else []
     done = False
     try:
-        out = _run_method(args, target, names, start, scene, warning)
+        out = _run_fit(args, problem, solver, warning)
         done = True
         return out
     finally:
@@ -373,32 +388,13 @@ def run_fit(args) -> dict:
             _settle_old(args.out, aside, done)
 
 
-def _run_method(args, target, names, start, scene, warning) -> dict:
-    """The fit itself, once every flag is checked (:func:`run_fit`); writes fit.json and fit.png into --out."""
+def _run_fit(args, problem, solver, warning) -> dict:
+    """The fit itself, once every option is checked (:func:`run_fit`); writes fit.json and fit.png into --out."""
     if warning and not args.quiet:
         print(f"warning: {warning}", file=sys.stderr)
-    ck = os.path.join(args.out, "checkpoint.npz") if args.out else None
-    common = dict(start=start, validate_seeds=args.validate_seeds, seed=args.seed, progress=not args.quiet,
-                  scene=scene)
-    if args.method == "newton":
-        res = newton_fit(target, names, iters=args.iters or 8, seeds=args.seeds, h=args.fd_step or 0.05,
-                         max_step=args.max_step or 0.4, disorder=DISORDER if args.disorder is None else args.disorder,
-                         **common)
-    elif args.method == "grid":
-        res = grid_fit(target, names, points=args.points, rounds=args.iters or 3, seeds=args.seeds,
-                       disorder=args.disorder, **common)
-    elif args.method == "cma":
-        res = cma_fit(target, names, iters=args.iters or 8, popsize=args.popsize, sigma=args.sigma, seeds=args.seeds,
-                      disorder=args.disorder, **common)
-    elif args.method == "score":
-        res = score_fit(target, names, iters=args.iters or 10, seeds=args.seeds, lr=args.lr,
-                        tau=_tau(args, 0.05, 0.01), steps=args.steps, checkpoint=ck,
-                        resume=args.resume, **common)
-    else:
-        res = relaxed_fit(target, names, iters=args.iters or 20, lr=args.lr,
-                          tau=_tau(args, 0.5, None), steps=args.steps,
-                          residual=args.residual, check_seeds=args.seeds, checkpoint=ck, resume=args.resume,
-                          **common)
+    ck = os.path.join(args.out, "checkpoint.npz") if args.out and args.method in CHECKPOINTED else None
+    res = solve(problem, solver, progress=not args.quiet, checkpoint=ck, resume=args.resume)
+    target, scene = problem.target, problem.scene
     out = res.to_json()
     out["target"] = {"width_mm": target.width_mm, "height_mm": target.height_mm}
     out["dim"] = args.dim

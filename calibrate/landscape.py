@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.judge import crest_at
-from calibrate.fit.loops import BOUNDS
+from calibrate.fit.problem import BOUNDS
 from calibrate.loss import loss
 from calibrate.plots import plot_landscape
 from calibrate.targets import Target

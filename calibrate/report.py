@@ -32,8 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from calibrate.judge import crest_at, default_scene, small_scene
-from calibrate.fit import cma_fit, grid_fit, relaxed_fit, score_fit
-from calibrate.fit.loops import TraceRow
+from calibrate.fit import TraceRow, cma_fit, grid_fit, relaxed_fit, score_fit
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from calibrate.loss import loss
 from calibrate.estimators.relaxed import relaxed_gradient

@@ -20,7 +20,8 @@ import pytest
 
 from calibrate.cli import build_parser as cal_parser, main as cal_main
 from calibrate.fit import relaxed_fit
-from calibrate.fit.loops import TraceRow, _load_checkpoint, _save_checkpoint
+from calibrate.fit import TraceRow
+from calibrate.fit.checkpoint import load_checkpoint, save_checkpoint
 from jaxca import scenes
 from jaxca.cli import main as ca_main
 from jaxca.engine import ensemble_keys, simulate
@@ -156,7 +157,7 @@ def test_ctrl_c_says_where_the_checkpoint_is(tmp_path, capsys, monkeypatch):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "relaxed_fit", interrupted)
+    monkeypatch.setattr(cli, "solve", interrupted)
     rc = cal_main(["fit", "--dim", "2", "--method", "relaxed", "--out", str(tmp_path), "--resume", "--quiet"])
     err = _one_line(capsys.readouterr().err)
     assert rc == 130 and "checkpoint.npz" in err and "--resume" in err
@@ -245,12 +246,12 @@ NAMES = ("mu_grain", "mu_floor")
 
 
 def _checkpoint(path, **override):
-    """A checkpoint as adam_loop writes it, with fields replaced by ``override``; returns the fresh state."""
+    """A checkpoint as the driver writes it, with fields replaced by ``override``; returns the fresh state."""
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.1))
     theta = np.zeros(2, np.float32)
     state = opt.init(theta)
     rows = [TraceRow(dict(zip(NAMES, (0.9, 0.4))), 0.5, 150.0, 30.0, 0.01)]
-    _save_checkpoint(str(path), theta, state, rows, [1.0], {"method": "relaxed"})
+    save_checkpoint(str(path), theta, state, rows, [1.0], {"method": "relaxed"})
     if override:
         with np.load(path) as ck:
             d = {k: ck[k] for k in ck.files}
@@ -277,7 +278,7 @@ def test_edited_checkpoint_is_refused(case, tmp_path):
     state = _checkpoint(ck, **override)
     before = ck.read_bytes()
     with pytest.raises(ValueError) as e:
-        _load_checkpoint(str(ck), {"method": "relaxed"}, state, NAMES)
+        load_checkpoint(str(ck), {"method": "relaxed"}, state, NAMES)
     assert phrase in _one_line(str(e.value)) and "--resume" in str(e.value)
     assert ck.read_bytes() == before
 
@@ -285,7 +286,7 @@ def test_edited_checkpoint_is_refused(case, tmp_path):
 def test_intact_checkpoint_loads(tmp_path):
     ck = tmp_path / "checkpoint.npz"
     state = _checkpoint(ck)
-    theta, _, rows, it, times = _load_checkpoint(str(ck), {"method": "relaxed"}, state, NAMES)
+    theta, _, rows, it, times = load_checkpoint(str(ck), {"method": "relaxed"}, state, NAMES)
     assert theta.shape == (2,) and it == 1 and len(rows) == 1 and times == [1.0]
 
 

@@ -172,7 +172,7 @@ def test_cli_simulate_and_sweep_with_disorder(capsys):
 @pytest.mark.slow  # 21 s (the default tier's budget)
 def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys):
     from calibrate.cli import main as cal_main
-    from calibrate.fit.loops import as_friction
+    from calibrate.fit import as_friction
     from calibrate.judge import crest_at
 
     argv = ["fit", "--small", "--dim", "2", "--method", "grid", "--disorder", "0.2", "--points", "3", "--iters", "1",
@@ -186,7 +186,7 @@ def test_calibrate_fit_grid_with_disorder_is_judged_on_the_disordered_ca(capsys)
     plain = crest_at(as_friction([{k: v for k, v in d["mu"].items() if k != "disorder"}]), seeds=4, seed=1,
                      scene=SMALL)
     assert float(plain["width_mm"][0]) != float(ev["width_mm"][0])
-    # --disorder is not --sigma (CMA-ES's step), and the gradient methods refuse it until their twin has it.
+    # --disorder is not --cma-step (CMA-ES's step), and the gradient methods refuse it until their twin has it.
     assert cal_main(["fit", "--small", "--dim", "2", "--method", "relaxed", "--disorder", "0.2", "--quiet"]) == 2
     assert "--disorder" in capsys.readouterr().err
 

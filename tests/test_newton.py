@@ -6,7 +6,7 @@ import pytest
 
 from calibrate.cli import build_parser, fill_dim_defaults, main
 from calibrate.fit import newton_fit
-from calibrate.fit.methods import _jacobian, gauss_newton_step
+from calibrate.fit.newton import crn_jacobian, gauss_newton_step
 from calibrate.fit.uncertainty import one_cell_range
 from calibrate.judge import crest_at, small_scene
 from calibrate.targets import Target
@@ -48,7 +48,7 @@ def test_jacobian_threshold_is_student_t_on_the_members():
         diff = 0.5 + base  # mean 0.5, std ~1.07 (n=8) / 1.15 (n=4)
         tval = diff.mean() / (diff.std(ddof=1) / np.sqrt(n))
         diff = diff * 1.0 + (2.6 - tval) * diff.std(ddof=1) / np.sqrt(n)  # shift the mean to t = 2.6
-        jac, sem = _jacobian(ev_for(diff), [(1, 2, 1.0)])
+        jac, sem = crn_jacobian(ev_for(diff), [(1, 2, 1.0)])
         assert diff.mean() / sem[0, 0] == pytest.approx(2.6)
         assert bool(jac[0, 0] != 0) == kept
 
@@ -58,7 +58,7 @@ def test_jacobian_keeps_signal_and_zeroes_a_single_member_jump():
     ev = {"width_all": np.array([[150.0] * 8, [150.0] * 8, list(146.0 + 0.1 * np.arange(8)), [150.0] * 8,
                                  [150.0] * 8]),
           "height_all": np.array([[28.0] * 8] * 4 + [[28.0] * 7 + [31.5]])}
-    jac, sem = _jacobian(ev, [(1, 2, 0.1), (3, 4, 0.1)])
+    jac, sem = crn_jacobian(ev, [(1, 2, 0.1), (3, 4, 0.1)])
     assert jac[0, 0] == pytest.approx(np.mean(146.0 + 0.1 * np.arange(8) - 150.0) / 0.1)
     assert jac[1, 1] == 0.0 and sem[1, 1] > 0  # one member of 8 jumping a cell is not significant (t at 95 %)
 

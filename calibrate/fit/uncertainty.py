@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibrate.fit.loops import BOUNDS
+from calibrate.fit.problem import BOUNDS
 from jaxca.lattice import CELL_MM
 
 __all__ = ["one_cell_range", "range_text"]
