@@ -292,8 +292,7 @@ the exact CA at a known mu, so you can see whether the range holds the truth;
     code(SETUP),
     code('''
 from calibrate.judge import crest_at, default_scene, small_scene
-from calibrate.fit import DISORDER, grid_fit, newton_fit
-from calibrate.fit.loops import as_friction
+from calibrate.fit import SIGMA, as_friction, grid_fit, newton_fit
 from calibrate.fit.uncertainty import range_text
 from calibrate.plots import plot_fit
 from calibrate.targets import EXPERIMENT, Target
@@ -303,10 +302,10 @@ if FULL:
 else:
     scene = small_scene(3)
     truth = {"mu_grain": 0.62, "mu_floor": 0.43}
-    made = crest_at(Friction(**truth, sigma=DISORDER), seeds=64, seed=99, scene=scene)
+    made = crest_at(Friction(**truth, sigma=SIGMA), seeds=64, seed=99, scene=scene)
     target = Target(float(made["width_mm"][0]), float(made["height_mm"][0]))
 print(f"scene {scene.shape}, {scene.n_grains} grains; target {target.width_mm:.2f} x {target.height_mm:.2f} mm;"
-      f" truth {truth}; sigma {DISORDER}")'''),
+      f" truth {truth}; sigma {SIGMA}")'''),
     code('''
 r = newton_fit(target, scene=scene, validate_seeds=64, progress=False)
 display(Image(filename=plot_fit(r, target, "fit_newton.png")))
@@ -352,7 +351,7 @@ The grid search runs the same exact disordered CA. What matters is the exact cre
 error against the exact member-runs each method spent (the validation not counted)."""),
     code('''
 gr = grid_fit(target, scene=scene, points=5, rounds=2, seeds=2 if FULL else 8, validate_seeds=64,
-              disorder=DISORDER, progress=False)
+              sigma=SIGMA, progress=False)
 for name, res in (("newton", r), ("grid", gr)):
     e = res.exact
     print(f"{name:7s} mu_grain {res.mu['mu_grain']:.3f}, mu_floor {res.mu['mu_floor']:.3f}: exact error"

@@ -32,8 +32,7 @@ import time
 import numpy as np
 
 from calibrate.cli import main
-from calibrate.fit import DISORDER
-from calibrate.fit.loops import as_friction
+from calibrate.fit import SIGMA, as_friction
 from calibrate.judge import crest_at, default_scene
 from jaxca import Friction
 
@@ -59,7 +58,7 @@ def brief(d):
 
 
 def synthetic():
-    ev = crest_at(Friction(**TRUTH, sigma=DISORDER), seeds=64, seed=11, scene=default_scene(3))
+    ev = crest_at(Friction(**TRUTH, sigma=SIGMA), seeds=64, seed=11, scene=default_scene(3))
     w, h = float(ev["width_mm"][0]), float(ev["height_mm"][0])
     d = fit("synthetic3d_060_030", "--target-width-mm", str(w), "--target-height-mm", str(h))
     rng, err = d["uncertainty"], d["exact"]["error_mm"]
@@ -95,8 +94,8 @@ def sigma():
 
 PARTS = {
     "newton": ("real3d_newton", lambda: brief(fit("real3d_newton"))),
-    "grid": ("real3d_grid", lambda: brief(fit("real3d_grid", "--method", "grid", "--disorder", str(DISORDER)))),
-    "cma": ("real3d_cma", lambda: brief(fit("real3d_cma", "--method", "cma", "--disorder", str(DISORDER)))),
+    "grid": ("real3d_grid", lambda: brief(fit("real3d_grid", "--method", "grid", "--disorder", str(SIGMA)))),
+    "cma": ("real3d_cma", lambda: brief(fit("real3d_cma", "--method", "cma", "--disorder", str(SIGMA)))),
     "synthetic": ("synthetic3d_060_030", synthetic),
     "profile": ("profile3d", profile),
     "sigma": ("sigma3d", sigma),
