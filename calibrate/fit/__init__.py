@@ -25,5 +25,5 @@ from calibrate.fit.problem import BOUNDS, FIT_NAMES, SIGMA, Problem, as_friction
 from calibrate.fit.result import FitResult, TraceRow
 
 __all__ = ["BOUNDS", "CONFIGS", "CmaConfig", "FIT_NAMES", "FitResult", "GridConfig", "NewtonConfig", "Problem",
-           "RelaxedConfig", "SIGMA", "ScoreConfig", "SettingError", "TraceRow", "as_friction", "cma_fit", "fit", "grid_fit",
-           "newton_fit", "reachability_warning", "relaxed_fit", "score_fit", "setup", "solve", "validate"]
+           "RelaxedConfig", "SIGMA", "ScoreConfig", "SettingError", "TraceRow", "as_friction", "cma_fit", "fit",
+           "grid_fit", "newton_fit", "reachability_warning", "relaxed_fit", "score_fit", "setup", "solve", "validate"]

@@ -9,8 +9,10 @@ exact CA (:func:`calibrate.judge.crest_at`) and the gradient estimators
 take; every evaluation of the fit goes through it.  A result records the
 coefficients as a dict (:meth:`Problem.record`: ``mu_grain``, ``mu_floor``,
 ``mu_wall``, and ``disorder`` for sigma where the fit ran with it);
-:func:`as_friction` reads such records back.  The loss (:mod:`calibrate.loss`, paper Table 3 target by
-default) and the scaled residuals of Gauss-Newton are of the same crest::
+:func:`as_friction` reads such records back.
+
+The loss (:mod:`calibrate.loss`, paper Table 3 target by default) and the
+scaled residuals of Gauss-Newton are of the same crest::
 
     r_q = sqrt(w_q) (c_q - t_q) / t_q,    L = sum_q r_q^2,    q in {width, height}
 
@@ -204,6 +206,7 @@ class Problem:
         return {n: float(v) for n, v in zip(self.names, x)}
 
     def text(self, x) -> str:
+        """``x`` for a progress line, e.g. ``mu_grain=0.9000, mu_floor=0.4300``."""
         return ", ".join(f"{n}={v:.4f}" for n, v in zip(self.names, x))
 
     def to_theta(self, x) -> np.ndarray:
