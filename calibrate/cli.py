@@ -314,11 +314,11 @@ SET_ASIDE = ".replaced-"
 """Prefix under which ``--force`` keeps the old fit's files until the new fit has written its own."""
 
 
-def _check_out_folder(args):
+def check_out_folder(args):
     """A fit's --out folder: created and writable; refused if it holds another fit, unless --resume or --force.
 
     With ``--force`` the old fit's files are set aside (renamed) and returned:
-    :func:`_settle_old` removes them once the new fit has written, or puts
+    :func:`settle_old` removes them once the new fit has written, or puts
     them back if it failed before writing anything, so a refused or failed
     run never costs the old result and never leaves two fits mixed.
     """
@@ -334,7 +334,7 @@ def _check_out_folder(args):
     return held
 
 
-def _settle_old(out, aside, done):
+def settle_old(out, aside, done):
     """After a ``--force`` fit: drop the set-aside files if it wrote (``done`` or a new checkpoint), else restore."""
     wrote = done or any(os.path.exists(os.path.join(out, f)) for f in FIT_FILES)
     for f in aside:
@@ -377,7 +377,7 @@ def run_fit(args) -> dict:
     warning = reachability_warning(target, scene)
     biggest = max(solver.config.ensemble(len(names)), solver.config.validate_seeds)
     check_fits(scene.shape, rule_for(scene, True), biggest, what=f"the fit's largest ensemble ({biggest:,} members)")
-    aside = _check_out_folder(args) if args.out else []
+    aside = check_out_folder(args) if args.out else []
     done = False
     try:
         out = _run_fit(args, problem, solver, warning)
@@ -385,7 +385,7 @@ def run_fit(args) -> dict:
         return out
     finally:
         if aside:
-            _settle_old(args.out, aside, done)
+            settle_old(args.out, aside, done)
 
 
 def _run_fit(args, problem, solver, warning) -> dict:

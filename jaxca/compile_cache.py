@@ -1,15 +1,15 @@
 """The command lines' persistent compilation cache: a compiled runner is compiled once per machine.
 
-Every compiled chunk runner of the 3D friction rule takes about 7 s to
-compile on this project's 2-core CPU, one per ensemble size, scene, rule
-and crop height; the main job (``python -m calibrate fit``) compiles six
-(three ensemble sizes, each at full height and cropped), about 45 s of its
-run.  JAX's own persistent compilation cache (``jax_compilation_cache_dir``)
-keeps every executable that took at least ``MIN_COMPILE_S`` to compile on
-disk, keyed by its program, the jaxlib version, the device and the XLA
-flags, and a later process loads it instead of compiling again (about 1.5 s
-instead of 7 s for a 3D runner).  A loaded executable is the one that was
-compiled: results are the same bit for bit.
+Every compiled chunk runner of the 3D friction rule takes seconds to
+compile, one per ensemble size, scene, rule and crop height; the main job
+(``python -m calibrate fit``) compiles several (each ensemble size at full
+height and cropped).  JAX's own persistent compilation cache
+(``jax_compilation_cache_dir``) keeps every executable that took at least
+``MIN_COMPILE_S`` to compile on disk, keyed by its program, the jaxlib
+version, the device and the XLA flags, and a later process loads it
+instead of compiling again, in a fraction of the time
+(``docs/performance.md`` has the measurements).  A loaded executable is
+the one that was compiled: results are the same bit for bit.
 
 Only the command lines (:func:`jaxca.cli.run_main`) turn it on; a library
 user calls :func:`enable` or sets ``jax_compilation_cache_dir`` themselves.

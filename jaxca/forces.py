@@ -274,7 +274,7 @@ def _layer(carry, x, *, mu_wall, w_n, w_h, k, lindley_fn, fused):
     grain, bb, mu, below_open, side_solid = x
     n_axes = grain.ndim
     dirs = directions(n_axes)
-    # The 2D twin shifts rows by concatenation, as it did before it shared this pass: XLA fuses the
+    # The 2D twin shifts rows by concatenation (shift_x) rather than neighbour: XLA fuses the
     # two forms differently, and this keeps the twin's float32 results bit for bit (the exact rule's
     # bool masks are the same either way).
     nb = neighbour if n_axes > 1 else (lambda a, d, fill: shift_x(a, d[0], fill))

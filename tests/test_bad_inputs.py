@@ -165,7 +165,7 @@ def test_ctrl_c_says_where_the_checkpoint_is(tmp_path, capsys, monkeypatch):
 
 
 def test_force_keeps_the_old_fit_until_the_new_one_is_written(tmp_path):
-    from calibrate.cli import _check_out_folder, _settle_old
+    from calibrate.cli import check_out_folder, settle_old
 
     def names():
         return sorted(p.name for p in tmp_path.iterdir())
@@ -173,14 +173,14 @@ def test_force_keeps_the_old_fit_until_the_new_one_is_written(tmp_path):
     for name in ("fit.json", "fit.png", "checkpoint.npz", "notes.txt"):
         (tmp_path / name).write_text("old")
     args = cal_parser().parse_args(["fit", "--out", str(tmp_path), "--force"])
-    aside = _check_out_folder(args)
+    aside = check_out_folder(args)
     assert names() == [".replaced-checkpoint.npz", ".replaced-fit.json", ".replaced-fit.png", "notes.txt"]
-    _settle_old(str(tmp_path), aside, done=False)  # the new fit failed before writing: the old one is back
+    settle_old(str(tmp_path), aside, done=False)  # the new fit failed before writing: the old one is back
     assert names() == ["checkpoint.npz", "fit.json", "fit.png", "notes.txt"]
     assert (tmp_path / "fit.json").read_text() == "old"
-    aside = _check_out_folder(args)
+    aside = check_out_folder(args)
     (tmp_path / "fit.json").write_text("new")
-    _settle_old(str(tmp_path), aside, done=True)  # it wrote: only its files and the user's remain
+    settle_old(str(tmp_path), aside, done=True)  # it wrote: only its files and the user's remain
     assert names() == ["fit.json", "notes.txt"] and (tmp_path / "fit.json").read_text() == "new"
 
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calibrate.estimators.coupled import _estimator, _runs, coupled_gradient
+from calibrate.estimators.coupled import compiled_estimator, coupled_runs, coupled_gradient
 from calibrate.estimators.score import stochastic_rule_for
 from calibrate.judge import small_scene
 from jaxca import Friction
@@ -73,7 +73,7 @@ def test_without_a_flip_the_rule_is_the_stochastic_rule_bit_for_bit(estimate):
 @pytest.mark.slow  # 33 s (the default tier's budget)
 def test_a_flip_inverts_exactly_one_decision():
     theta, keys = _theta(POINT), ensemble_keys(0, SEEDS)
-    runs = _runs(SCENE, STEPS, NAMES)
+    runs = coupled_runs(SCENE, STEPS, NAMES)
     occ, _ = _run(theta, keys)
     state = State(jnp.asarray(occ[0]), jnp.int32(STEPS))  # a settling pile still has pushed chains
     hw = jax.jit(runs.head_weights)
@@ -122,7 +122,7 @@ def test_unbiased_against_common_random_number_differences(estimate, name, h):
 def test_finite_and_no_recompile_when_mu_changes(estimate):
     other = coupled_gradient(SCENE, Friction(mu_grain=0.7, mu_floor=0.35), tau=0.15, seeds=SEEDS, steps=STEPS,
                              names=NAMES, seed=5)
-    assert _estimator(SCENE, STEPS, NAMES)._cache_size() == 1
+    assert compiled_estimator(SCENE, STEPS, NAMES)._cache_size() == 1
     for r in (estimate, other):
         vals = [r["width_mm"], r["height_mm"], r["loss"]]
         for key in ("grad", "grad_sem", "weight"):

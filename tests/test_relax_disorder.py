@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calibrate.estimators.pathwise import _estimator as pathwise_estimator
+from calibrate.estimators.pathwise import compiled_estimator as pathwise_estimator
 from calibrate.estimators.pathwise import pathwise_gradient
 from calibrate.judge import crest_at, small_scene
 from jaxca import Friction

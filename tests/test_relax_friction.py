@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from calibrate.judge import default_scene
-from calibrate.estimators.relaxed import _estimator, relaxed_gradient
+from calibrate.estimators.relaxed import compiled_estimator, relaxed_gradient
 from calibrate.estimators.score import score_gradient
 from jaxca import Friction, scenes
 from jaxca.twin import gravity as relax
@@ -94,9 +94,9 @@ def test_relaxed_cylinder_run_conserves_mass_and_narrows_with_mu_floor():
 @pytest.mark.slow  # 16 gradients of each estimator under debug_nans: about 30 s (the default tier's budget)
 def test_gradients_finite_under_debug_nans_and_no_recompile():
     """No NaN or inf in either estimator at tau in {1, 0.1, 0.01, 0.001}; mu and tau never recompile."""
-    from calibrate.estimators.score import _estimator as score_estimator
+    from calibrate.estimators.score import compiled_estimator as score_estimator
 
-    fn = _estimator(SCENE, 60, False, False)
+    fn = compiled_estimator(SCENE, 60, False, False)
     sfn = score_estimator(SCENE, 60)
     before, sbefore = fn._cache_size(), sfn._cache_size()
     with jax.debug_nans(True):

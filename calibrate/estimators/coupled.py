@@ -120,8 +120,8 @@ ALT_TAG = 0xFFFFFFFE
 """``fold_in`` data of the estimator's own random stream: neither a step count nor the site bits' tag."""
 
 
-class _Runs(NamedTuple):
-    """The traced pieces of one ``(scene, steps, names)``, for :func:`_estimator` and the tests."""
+class Runs(NamedTuple):
+    """The traced pieces of one ``(scene, steps, names)``, for :func:`compiled_estimator` and the tests."""
 
     head_weights: Callable  # (state, key, theta, flip=None) -> (new state, g = fire - p, w (n, *slots))
     primal: Callable  # (key, theta) -> (final occ, S (n,), t* (n,), i* (n,))
@@ -130,7 +130,9 @@ class _Runs(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _runs(scene, steps: int, names: tuple) -> _Runs:
+def coupled_runs(scene, steps: int, names: tuple) -> Runs:
+    """The three compiled pieces of the estimator for ``(scene, steps, names)`` (:class:`Runs`): one step's head
+    weights, the primal run with its sampled decisions, and the alternative run with one decision inverted."""
     step = make_step(scene, stochastic_rule_for(scene), with_aux=True)
     occ0 = jnp.asarray(scene.init)
     slots = (2 * (scene.ndim - 1),) + occ0.shape
@@ -187,12 +189,14 @@ def _runs(scene, steps: int, names: tuple) -> _Runs:
         final, _ = jax.lax.scan(body, State(occ0, jnp.int32(0)), None, length=steps)
         return final.occ
 
-    return _Runs(head_weights, primal, alternative, slots)
+    return Runs(head_weights, primal, alternative, slots)
 
 
 @functools.lru_cache(maxsize=16)
-def _estimator(scene, steps: int, names: tuple):
-    runs = _runs(scene, steps, names)
+def compiled_estimator(scene, steps: int, names: tuple):
+    """The jitted estimate of :func:`coupled_gradient` for ``(scene, steps, names)``, cached: one compilation
+    each, whatever mu, tau and the target (static arguments only; traced ones are its inputs)."""
+    runs = coupled_runs(scene, steps, names)
     crest = lambda occ: jnp.stack(crest_mm(occ, scene.ndim)).astype(jnp.float32)
 
     def member(key, theta):
@@ -251,7 +255,7 @@ def coupled_gradient(scene, friction: Friction, tau=0.1, *, target: Target = EXP
         raise ValueError(f"names must be among {known} (the coefficients of {rule.name!r} and tau), got {names}")
     p = resolve_params(scene, rule, {"friction": friction, "tau": tau}, 1)
     theta = jax.tree.map(lambda v: v[0], p)
-    r = jax.device_get(_estimator(scene, int(steps), names)(theta, ensemble_keys(seed, seeds), target))
+    r = jax.device_get(compiled_estimator(scene, int(steps), names)(theta, ensemble_keys(seed, seeds), target))
     per = lambda a: {k: float(v) for k, v in zip(names, a)}
     crest = lambda a: {"width_mm": per(a[:, 0]), "height_mm": per(a[:, 1])}
     W, H = float(r["width_mm"]), float(r["height_mm"])

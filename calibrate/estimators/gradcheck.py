@@ -1,4 +1,4 @@
-"""Gradient check on the disordered CA: every estimator against exact finite differences (issue 16, item 4).
+"""Gradient check on the disordered CA: every estimator against exact finite differences.
 
 **Reference.** At each point mu = (mu_grain, mu_floor) and for each
 coefficient theta, the central finite difference of the *exact* disordered
@@ -37,7 +37,7 @@ point after warm-up are recorded; the score per estimator is the fraction of
 scored entries with the right sign and the median relative error
 ``|estimate - FD| / |FD|``; an estimate within ``ZERO_REL`` of |FD| of 0
 has no sign and counts as wrong.  The default gradient is, among the
-estimators that meet the issue's bar (>= 90 % signs right, median relative
+estimators that meet the bar (>= 90 % signs right, median relative
 error <= 30 %), the one with the best accuracy per second (1 / (median
 relative error x seconds per gradient)), if any meets it.
 
@@ -74,7 +74,7 @@ REL_SEM = 0.10
 CLEAR = 3.0
 """An FD entry is scored when |FD| >= CLEAR sem."""
 SIGN_BAR, REL_BAR = 0.90, 0.30
-"""The issue's bar for the default gradient: signs right in >= 90 % of scored entries, median rel. error <= 30 %."""
+"""The bar for the default gradient: signs right in >= 90 % of scored entries, median rel. error <= 30 %."""
 
 
 def _say(progress):

@@ -53,7 +53,9 @@ NAMES = ("mu_grain", "mu_floor")
 
 
 @functools.lru_cache(maxsize=8)
-def _estimator(scene, steps: int):
+def compiled_estimator(scene, steps: int):
+    """The jitted, member-vmapped estimate of :func:`pathwise_gradient` for ``(scene, steps)``, cached: one
+    compilation each, whatever the coefficients."""
     step = make_step(scene, rule_for(scene, True))
     occ0 = jnp.asarray(scene.init)
     solid = scene.solid
@@ -106,7 +108,7 @@ def pathwise_gradient(scene, friction: Friction, *, target: Target = EXPERIMENT,
     theta = jax.tree.map(lambda v: v[0], p)
     if not float(theta["friction"].sigma) > 0:
         raise ValueError("the pathwise estimator needs a disorder width sigma > 0 (at 0 its slide tests are steps)")
-    wh, dw, dh, settled = _estimator(scene, int(steps))(ensemble_keys(seed, seeds), theta)
+    wh, dw, dh, settled = compiled_estimator(scene, int(steps))(ensemble_keys(seed, seeds), theta)
     wh = np.asarray(wh, np.float64)
     W, H = (float(v) for v in wh.mean(axis=0))
     lw, lh = (float(v) for v in jax.grad(loss, argnums=(0, 1))(W, H, target))

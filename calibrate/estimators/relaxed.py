@@ -38,7 +38,9 @@ from calibrate.estimators.score import stochastic_rule_for
 
 
 @functools.lru_cache(maxsize=16)
-def _estimator(scene, steps: int, detach_forces: bool, disordered: bool = False):
+def compiled_estimator(scene, steps: int, detach_forces: bool, disordered: bool = False):
+    """The jitted loss, crest and gradient of :func:`relaxed_gradient` for its static arguments, cached: one
+    compilation each, whatever the coefficients, tau and the target."""
     def crest(theta):
         p = relaxed_friction_run(scene, theta["friction"], steps, tau=theta.get("tau"), detach_forces=detach_forces,
                                  disordered=disordered)
@@ -86,7 +88,7 @@ def relaxed_gradient(scene, friction: Friction, tau=None, *, target: Target = EX
     theta = jax.tree.map(lambda v: v[0], p)
     use_ext = exact_crest is not None
     ext = jnp.asarray(exact_crest if use_ext else (0.0, 0.0), jnp.float32)
-    value, crest, mass, g, rows = _estimator(scene, int(steps), bool(detach_forces), disordered)(theta, target, ext,
+    value, crest, mass, g, rows = compiled_estimator(scene, int(steps), bool(detach_forces), disordered)(theta, target, ext,
                                                                                                   use_ext)
     g, rows = flat(g), [flat(r) for r in rows]
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": float(crest[0]),

@@ -44,7 +44,9 @@ def stochastic_rule_for(scene):
 
 
 @functools.lru_cache(maxsize=16)
-def _estimator(scene, steps: int):
+def compiled_estimator(scene, steps: int):
+    """The jitted estimate of :func:`score_gradient` for ``(scene, steps)``, cached: one compilation each,
+    whatever the coefficients, tau and the target."""
     step = make_step(scene, stochastic_rule_for(scene), with_aux=True)
     occ0 = jnp.asarray(scene.init)
 
@@ -103,7 +105,7 @@ def score_gradient(scene, friction: Friction, tau=0.1, *, target: Target = EXPER
     p = resolve_params(scene, stochastic_rule_for(scene), {"friction": friction, "tau": tau}, 1)
     theta = jax.tree.map(lambda v: v[0], p)
     keys = ensemble_keys(seed, seeds)
-    g, rows, (W, H) = _estimator(scene, int(steps))(theta, keys, target)
+    g, rows, (W, H) = compiled_estimator(scene, int(steps))(theta, keys, target)
     g, rows = flat(g), [flat(r) for r in rows]
     W, H = float(W), float(H)
     return {"grad": {k: float(v) for k, v in g.items()}, "width_mm": W, "height_mm": H, "loss": loss(W, H, target),

@@ -159,7 +159,7 @@ class ScoreConfig(AdamConfig):
     seeds: int = 64
 
     INTS = {"iters": 1, "seeds": 2, "validate_seeds": 1, "steps": 1}
-    # a 3D score fit's leave-one-out baseline needs a few members (about 60 s an iteration at 8)
+    # a 3D score fit's leave-one-out baseline needs a few members, each a full 3D run per iteration
     DIMS = {2: {"seeds": 32}, 3: {"seeds": 8, "validate_seeds": 64}}
 
 

@@ -134,7 +134,7 @@ CROP_MIN_LAYERS = 8
 """Lattices lower than this are never cropped (little to gain for a compilation)."""
 
 CROP_MIN_CELLS = 16384
-"""Lattices of fewer cells are never cropped: a cropped runner is one more compilation (about 8 s for the 3D
+"""Lattices of fewer cells are never cropped: a cropped runner is one more compilation (seconds for the 3D
 friction rule), which only a large lattice's steps repay (the 3D scenes, not the 2D sections)."""
 
 CROP_FRACTION = 0.75
