@@ -332,7 +332,7 @@ g = r.uncertainty["mu_grain"]
 if g["low"] is None:  # no mu keeps the crest within one cell: profile around the fit instead
     g = dict(g, low=r.mu["mu_grain"], high=r.mu["mu_grain"])
 xs = np.linspace(max(0.1, g["low"] - 0.1), min(1.5, g["high"] + 0.1), 7)
-prof = crest_at(as_friction([r.mu]).replace(mu_grain=xs), seeds=32 if FULL else 16, seed=5, scene=scene)
+prof = crest_at(as_friction([r.mu]).at(0).replace(mu_grain=xs), seeds=32 if FULL else 16, seed=5, scene=scene)
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
 for ax, q, t in zip(axes, ("width", "height"), (target.width_mm, target.height_mm)):
     ax.errorbar(xs, prof[f"{q}_mm"], yerr=2 * prof[f"{q}_sem"], fmt="o-", ms=3, label="exact CA (+-2 sem)")

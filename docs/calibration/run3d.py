@@ -73,7 +73,7 @@ def profile():
     with open(os.path.join(HERE, "real3d_newton", "fit.json")) as fh:
         d = json.load(fh)
     xs = np.round(np.arange(0.43, 0.5601, 0.01), 3)
-    ev = crest_at(as_friction([d["mu"]]).replace(mu_grain=xs), seeds=8, seed=21, scene=default_scene(3))
+    ev = crest_at(as_friction([d["mu"]]).at(0).replace(mu_grain=xs), seeds=8, seed=21, scene=default_scene(3))
     w, h = ev["width_mm"], ev["height_mm"]
     inside = (np.abs(w - 155.0) <= 3.5) & (np.abs(h - 30.0) <= 3.5)
     return {"mu": d["mu"], "mu_grain": xs.tolist(), "seeds": 8, "width_mm": w.tolist(),
