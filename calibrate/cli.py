@@ -12,6 +12,8 @@ import numpy as np
 from calibrate import bench, landscape
 from calibrate.judge import crest_at, default_scene, rule_for, small_scene
 from calibrate.fit import CONFIGS, SettingError, reachability_warning, setup, solve
+from calibrate.fit.methods import DEFAULT_FIT
+from calibrate.fit.problem import fit_names
 from calibrate.fit.uncertainty import range_text
 from calibrate.estimators.gradcheck import check_settings, estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
@@ -61,7 +63,9 @@ def build_parser():
                    " finite differences (the main job); relaxed: Adam with the 2D relaxed model's Jacobian and the"
                    " exact CA's residual; score: Adam on the score-function gradient; grid: gradient-free grid search"
                    " on the exact CA; cma: CMA-ES on the exact CA (needs the 'cma' package)")
-    f.add_argument("--fit", default="mu_grain,mu_floor", help="comma-separated coefficients to fit")
+    f.add_argument("--fit", default=None, help="what to fit: dynamic (mu_grain_dynamic and mu_floor_dynamic, the"
+                   " static ones held at --start-mu-grain and --start-mu-floor), static (mu_grain and mu_floor), or"
+                   " comma-separated names (default: dynamic for newton, the main job; static for the others)")
     f.add_argument("--start-mu-grain", type=float, default=MEASURED_MU["mu_grain"], help="starting mu_grain (Table 4)")
     f.add_argument("--start-mu-floor", type=float, default=MEASURED_MU["mu_floor"], help="starting mu_floor (Table 4)")
     for dest, (flag, kind, what) in SETTINGS.items():
@@ -369,7 +373,7 @@ def run_fit(args) -> dict:
         raise ValueError("--resume needs --out DIR (the checkpoint lives there)")
     fill_dim_defaults(args)
     target = Target(args.target_width_mm, args.target_height_mm, args.width_weight, args.height_weight)
-    names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
+    names = fit_names(DEFAULT_FIT[args.method] if args.fit is None else args.fit)
     start = {"mu_grain": args.start_mu_grain, "mu_floor": args.start_mu_floor}
     scene = (small_scene if args.small else default_scene)(args.dim)
     problem, solver = setup(args.method, target, names, start=start, scene=scene, seed=args.seed,
@@ -426,9 +430,20 @@ def _text(args, out) -> str:
             return ""
         return ", no mu gets the crest within one cell" if rng[n]["low"] is None else ", not identified by the crest"
 
-    lines.append("  against the measured mu (Table 4): " + ", ".join(
-        f"{n} {out['mu'][n]:.3f} vs {MEASURED_MU[n]:g} ({out['mu'][n] - MEASURED_MU[n]:+.3f}{said(n)})"
-        for n in fitted))
+    static = [n for n in fitted if n in MEASURED_MU]
+    if static:
+        lines.append("  against the measured mu (Table 4): " + ", ".join(
+            f"{n} {out['mu'][n]:.3f} vs {MEASURED_MU[n]:g} ({out['mu'][n] - MEASURED_MU[n]:+.3f}{said(n)})"
+            for n in static))
+    dynamic = [n for n in fitted if n not in MEASURED_MU]
+    if dynamic:
+        lines.append("  dynamic friction: " + ", ".join(
+            f"{n} {out['mu'][n]:.3f} ({out['mu'][n] / out['mu'][n[:-len('_dynamic')]]:.2f} of the static"
+            f" {out['mu'][n[:-len('_dynamic')]]:g}{said(n)})" for n in dynamic))
+    held = [n for n in ("mu_grain", "mu_floor") if n not in fitted]
+    if held:
+        lines.append("  held: " + ", ".join(f"{n} {out['mu'][n]:g}" + (" (measured, Table 4)" if out["mu"][n] ==
+                                                                         MEASURED_MU[n] else "") for n in held))
     if out.get("uncertainty"):
         lines.append("  one-cell range (the Jacobian and the validation's sem; docs: calibrate/fit/uncertainty.py):")
         lines += ["    " + ln for ln in range_text(out["uncertainty"], fitted).splitlines()]

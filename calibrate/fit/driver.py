@@ -127,7 +127,7 @@ def _result(problem, solver, final, steps, times) -> FitResult:
         rng = one_cell_range(problem.record(final.x), final.jacobian,
                              (exact["width_mm"]["mean"], exact["height_mm"]["mean"]),
                              (exact["width_mm"]["sem"], exact["height_mm"]["sem"]), problem.target, problem.names,
-                             fit_sem=final.fit_sem)
+                             fit_sem=final.fit_sem, bounds=problem.box)
     rows = [s.row for s in steps]
     cum = list(itertools.accumulate(s.members for s in steps)) if solver.exact_rows else None
     return FitResult(

@@ -25,8 +25,16 @@ from calibrate.fit.config import RelaxedConfig, ScoreConfig
 __all__ = ["relaxed_solver", "score_solver"]
 
 
+def _static_only(problem, method):
+    """``ValueError`` unless the problem fits and holds static friction only (the twin has no dynamic friction)."""
+    if any(n.endswith("_dynamic") for n in (*problem.names, *problem.held)):
+        raise ValueError(f"the {method} method's twin has static friction only; fit the dynamic coefficients with"
+                         " newton, grid or cma (the exact CA), or give --fit static")
+
+
 def relaxed_solver(problem, config: RelaxedConfig) -> AdamSolver:
     """Adam on the relaxed model's Jacobian; the 2D pipe-lift cylinder only (``ValueError`` otherwise)."""
+    _static_only(problem, "relaxed")
     scene, target, steps = problem.scene, problem.target, config.steps
     if scene.ndim != 2:
         raise ValueError("the relaxed method is 2D only (the mean-field relaxation has no 3D form yet); fit a 3D"
@@ -57,6 +65,8 @@ def relaxed_solver(problem, config: RelaxedConfig) -> AdamSolver:
 
 def score_solver(problem, config: ScoreConfig) -> AdamSolver:
     """Adam on the score-function gradient, 2D or 3D."""
+    _static_only(problem, "score")
+
     def estimate(x, tau_k, k):
         return score_gradient(problem.scene, problem.params(x), tau=tau_k, target=problem.target,
                               seeds=config.seeds, seed=problem.seed + 7919 * k, steps=config.steps)

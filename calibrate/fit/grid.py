@@ -17,7 +17,6 @@ import numpy as np
 from calibrate.fit.asktell import Best, judge_round
 from calibrate.fit.config import GridConfig
 from calibrate.fit.driver import Final, Solver
-from calibrate.fit.problem import BOUNDS
 
 __all__ = ["GridSolver"]
 
@@ -39,7 +38,7 @@ class GridSolver(Solver):
         return self.config.rounds
 
     def init(self, problem) -> GridState:
-        return GridState(tuple(tuple(BOUNDS[n]) for n in problem.names), None, None)
+        return GridState(tuple(zip(*problem.bounds)), None, None)
 
     def step(self, problem, s: GridState, k):
         points, names = self.config.points, problem.names
@@ -52,9 +51,9 @@ class GridSolver(Solver):
                           width_mm=ev["width_mm"].reshape(shape).tolist(),
                           height_mm=ev["height_mm"].reshape(shape).tolist())
         box = []
-        for (lo, hi), c, n in zip(s.box, best.x, names):  # shrink the box around the best point
+        for (lo, hi), c, lo_b, hi_b in zip(s.box, best.x, *problem.bounds):  # shrink the box around the best point
             step_mu = (hi - lo) / (points - 1)
-            box.append((max(BOUNDS[n][0], c - step_mu), min(BOUNDS[n][1], c + step_mu)))
+            box.append((max(lo_b, c - step_mu), min(hi_b, c + step_mu)))
         return GridState(tuple(box), best, record), step
 
     def final(self, problem, s: GridState, rows) -> Final:

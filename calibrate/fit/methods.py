@@ -15,7 +15,7 @@ from calibrate.fit.driver import solve
 from calibrate.fit.gradients import relaxed_solver, score_solver
 from calibrate.fit.grid import GridSolver
 from calibrate.fit.newton import NewtonSolver
-from calibrate.fit.problem import FIT_NAMES, Problem
+from calibrate.fit.problem import FIT, FIT_NAMES, Problem
 from calibrate.fit.result import FitResult
 from calibrate.targets import EXPERIMENT, Target
 
@@ -74,10 +74,16 @@ def fit(method, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, sce
     return solve(problem, solver, progress=progress, checkpoint=checkpoint, resume=resume)
 
 
-def newton_fit(target: Target = EXPERIMENT, names=FIT_NAMES, **kw) -> FitResult:
+DEFAULT_FIT = {"newton": "dynamic", "relaxed": "static", "score": "static", "grid": "static", "cma": "static"}
+"""What each method fits unless told: the main job (newton) the dynamic coefficients with the static ones held
+at the measured values; the others today's static fit (the twin has no dynamic friction)."""
+
+
+def newton_fit(target: Target = EXPERIMENT, names=FIT[DEFAULT_FIT["newton"]], **kw) -> FitResult:
     """The main job's fit: Gauss-Newton on the exact disordered CA (:mod:`calibrate.fit.newton`), with the
-    one-cell range of mu; settings :class:`~calibrate.fit.config.NewtonConfig` (``iters``, ``seeds``, ``h``,
-    ``max_step``, ``sigma``, ``validate_seeds``), the rest as :func:`fit`."""
+    one-cell range of mu; by default the dynamic coefficients, the static ones held at ``start`` (the measured
+    mu); ``names="static"`` fits the static ones.  Settings :class:`~calibrate.fit.config.NewtonConfig`
+    (``iters``, ``seeds``, ``h``, ``max_step``, ``sigma``, ``validate_seeds``), the rest as :func:`fit`."""
     return fit("newton", target, names, **kw)
 
 

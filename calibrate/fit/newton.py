@@ -48,16 +48,17 @@ import optax
 
 from calibrate.fit.config import NewtonConfig
 from calibrate.fit.driver import Final, Solver, Step
-from calibrate.fit.problem import BOUNDS, scaled_residuals
+from calibrate.fit.problem import scaled_residuals
 from calibrate.fit.result import TraceRow
 from jaxca.lattice import CELL_MM
 
 __all__ = ["NewtonSolver", "crn_jacobian", "fd_candidates", "gauss_newton_step"]
 
 
-def fd_candidates(x, names, h, central=True):
+def fd_candidates(x, bounds, h, central=True):
     """The current point, then the finite-difference points: ``(candidates, pairs)``, each a point like ``x``.
 
+    ``bounds``: ``(lo, hi)``, the box per coefficient (:attr:`Problem.bounds`).
     ``central``: ``x`` -/+ ``h`` along each coefficient (the central
     difference of ``fd_small``; next to a bound of the box the pair is
     shifted inside it, keeping its width ``2 h``).  Otherwise one forward
@@ -66,8 +67,7 @@ def fd_candidates(x, names, h, central=True):
     coefficient ``j``.
     """
     cands, pairs = [x], []
-    for j, n in enumerate(names):
-        lo_b, hi_b = BOUNDS[n]
+    for j, (lo_b, hi_b) in enumerate(zip(*bounds)):
         if central:
             a = min(max(x[j] - h, lo_b), hi_b - 2 * h)
             cands += [_with(x, j, a), _with(x, j, a + 2 * h)]
@@ -171,7 +171,7 @@ class NewtonSolver(Solver):
     def step(self, problem, s: NewtonState, k):
         cfg, names, (lo, hi) = self.config, problem.names, problem.bounds
         coarse = max(2, cfg.seeds // 2)
-        cands, pairs = fd_candidates(s.x, names, cfg.h, central=s.near)
+        cands, pairs = fd_candidates(s.x, problem.bounds, cfg.h, central=s.near)
         n_seeds = cfg.seeds if s.near else coarse
         ev = problem.evaluate(cands, n_seeds)
         c = (float(ev["width_mm"][0]), float(ev["height_mm"][0]))
@@ -225,4 +225,10 @@ class NewtonSolver(Solver):
         return s.stop is not None
 
     def final(self, problem, s: NewtonState, rows) -> Final:
-        return Final(s.best.x, jacobian=s.best.jac, fit_sem=s.best.sem, stop=s.stop)
+        """The best iterate, where a coefficient the crest does not measurably move (its Jacobian column is 0 at
+        95 % there) is put back to its start: it is not identified, so it keeps the value it was held at
+        rather than one a noisy early step gave it."""
+        x = np.array(s.best.x, np.float64)
+        flat = ~np.any(s.best.jac, axis=0)
+        x[flat] = problem.x0[flat]
+        return Final(x, jacobian=s.best.jac, fit_sem=s.best.sem, stop=s.stop)

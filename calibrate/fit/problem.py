@@ -30,18 +30,26 @@ import numpy as np
 from calibrate.judge import crest_at, default_scene
 from calibrate.loss import loss
 from calibrate.targets import EXPERIMENT, Target
-from jaxca.coefficients import Friction, check_field
+from jaxca.coefficients import COEFFICIENTS, DYNAMIC, Friction, check_field, check_mu_wall_read
 from jaxca.lattice import CELL_MM
 from jaxca.paper import MEASURED_MU
 from jaxca.scenes import Scene
 
-MU_NAMES = ("mu_grain", "mu_floor", "mu_wall")
-FIT_NAMES = ("mu_grain", "mu_floor")
-"""What a fit fits unless told otherwise."""
+MU_NAMES = COEFFICIENTS + DYNAMIC
+"""Every coefficient a fit can hold or fit: the static ones and the dynamic ones."""
 
-BOUNDS = {"mu_grain": (0.1, 1.5), "mu_floor": (0.1, 1.5), "mu_wall": (0.1, 1.5)}
+FIT = {"static": ("mu_grain", "mu_floor"), "dynamic": ("mu_grain_dynamic", "mu_floor_dynamic")}
+"""The two fits by name: today's static coefficients, or the dynamic ones with the static held (the main job)."""
+
+FIT_NAMES = FIT["static"]
+"""What a fit fits unless told otherwise (the main job, :func:`calibrate.fit.newton_fit`, fits ``FIT["dynamic"]``)."""
+
+BOUNDS = {"mu_grain": (0.1, 1.5), "mu_floor": (0.1, 1.5), "mu_wall": (0.1, 1.5),
+          **{n: (0.05, 1.5) for n in DYNAMIC}}
 """Box the fit searches, per coefficient (the range of the paper's Table 4
-and of granular friction in general; below 0.1 the pile runs away)."""
+and of granular friction in general; below 0.1 the pile runs away).  A
+dynamic coefficient's box ends at its static coefficient, as the fit holds
+it (:attr:`Problem.box`): dynamic friction never holds more than static."""
 
 SIGMA = 0.2
 """The friction disorder sigma the main job fits at, fixed (why: docs/friction-model.md section 12)."""
@@ -54,17 +62,20 @@ def scaled_residuals(crest, target: Target):
     return w, w * (np.asarray(crest, np.float64) - t)
 
 
-def to_mu(theta, names) -> dict:
-    """Bounded coefficients ``mu = lo + (hi - lo) sigmoid(theta)``: jnp on jax arrays (differentiable), else numpy."""
+def to_mu(theta, names, box=None) -> dict:
+    """Bounded coefficients ``mu = lo + (hi - lo) sigmoid(theta)``: jnp on jax arrays (differentiable), else numpy.
+
+    ``box``: ``{name: (lo, hi)}`` (default :data:`BOUNDS`)."""
     xp = jnp if isinstance(theta, jax.Array) else np
-    return {n: BOUNDS[n][0] + (BOUNDS[n][1] - BOUNDS[n][0]) / (1 + xp.exp(-theta[i])) for i, n in enumerate(names)}
+    box = box or BOUNDS
+    return {n: box[n][0] + (box[n][1] - box[n][0]) / (1 + xp.exp(-theta[i])) for i, n in enumerate(names)}
 
 
-def from_mu(mu, names) -> np.ndarray:
+def from_mu(mu, names, box=None) -> np.ndarray:
     """The inverse of :func:`to_mu` (clipped a little inside the box)."""
     out = []
     for n in names:
-        lo, hi = BOUNDS[n]
+        lo, hi = (box or BOUNDS)[n]
         f = np.clip((mu[n] - lo) / (hi - lo), 1e-4, 1 - 1e-4)
         out.append(np.log(f / (1 - f)))
     return np.array(out)
@@ -119,16 +130,25 @@ def reachability_warning(target: Target, scene) -> str | None:
     return "no model can reach the target: " + "; ".join(msgs) + ". The fit reports the best attainable crest."
 
 
-def _check_names(names):
+def fit_names(spec) -> tuple:
+    """The fitted coefficients of ``spec``: ``"static"``, ``"dynamic"`` (:data:`FIT`), or a sequence of names
+    (or one comma-separated string of them)."""
+    if isinstance(spec, str):
+        spec = FIT.get(spec.strip(), [n.strip() for n in spec.split(",") if n.strip()])
+    return tuple(spec)
+
+
+def _check_names(names, scene):
     if not names:
-        raise ValueError("nothing to fit: give at least one of mu_grain, mu_floor, mu_wall")
+        raise ValueError(f"nothing to fit: give static, dynamic or names from {', '.join(MU_NAMES)}")
     for n in names:
         if n not in BOUNDS:
-            raise ValueError(f"cannot fit {n!r}; choose from {sorted(BOUNDS)}")
+            raise ValueError(f"cannot fit {n!r}; choose static, dynamic or names from {', '.join(MU_NAMES)}")
     if len(set(names)) != len(names):
         raise ValueError(f"repeated coefficient in {names}")
-    if "mu_wall" in names:
-        raise ValueError("mu_wall has no effect on the cylinder once the pipe is lifted (no walls)")
+    for n in ("mu_wall", "mu_wall_dynamic"):
+        if n in names:
+            check_mu_wall_read(scene)
 
 
 @dataclass(frozen=True)
@@ -141,6 +161,7 @@ class Problem:
     base: dict  # every coefficient (mu_grain, mu_floor, mu_wall; "disorder": sigma when set): the held values
     seed: int  # base seed: the search's keys; validation seed + 1
     sigma: float | None = None  # the exact CA's friction disorder width; None: the paper's rule
+    box: dict | None = None  # {name: (lo, hi)} of the fitted coefficients (default BOUNDS)
 
     @classmethod
     def make(cls, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, scene=None, seed=0, sigma=None,
@@ -148,25 +169,35 @@ class Problem:
         """The problem, every argument checked (``ValueError``, one line).
 
         ``start``: coefficients to start from (the paper's measured mu where
-        silent); with ``bounded`` it must lie inside :data:`BOUNDS`.
+        silent; a dynamic coefficient starts at its static one); with
+        ``bounded`` it must lie inside the box (:data:`BOUNDS`, a dynamic
+        coefficient's capped at its static one).  ``names``: the fitted
+        coefficients, or ``"static"`` / ``"dynamic"`` (:data:`FIT`).
         ``sigma``: ``None`` (the paper's rule) or the fixed quenched friction
         disorder width of every exact run.  ``scene``: a jaxca Scene
         (default :func:`calibrate.judge.default_scene`).
         """
-        names = tuple(names)
-        _check_names(names)
+        names = fit_names(names)
+        if scene is not None and not isinstance(scene, Scene):
+            raise ValueError(f"scene must be a jaxca Scene (jaxca.scenes) or None, got {type(scene).__name__}")
+        scene = scene or default_scene()
+        _check_names(names, scene)
         unknown = sorted(set(start or {}) - set(MU_NAMES))
         if unknown:
             raise ValueError(f"start names {unknown}; a start gives only {list(MU_NAMES)} (the disorder is its own"
                              " argument, sigma)")
         base = dict(MEASURED_MU, **(start or {}))
-        for k, v in base.items():
-            check_field(k, v)
+        dynamic = [d for d in DYNAMIC if d in names or d in base]
+        for d in dynamic:  # a dynamic coefficient starts at its static one: no dynamic friction yet
+            base.setdefault(d, base[d[:-len("_dynamic")]])
+        Friction(**base).check()
         if sigma is not None:
             check_field("sigma", sigma)
             base["disorder"] = float(sigma)
+        box = {n: (BOUNDS[n][0], min(BOUNDS[n][1], base[n[:-len("_dynamic")]])) if n in DYNAMIC else BOUNDS[n]
+               for n in names}
         for n in names if bounded else ():
-            lo, hi = BOUNDS[n]
+            lo, hi = box[n]
             if not lo <= base[n] <= hi:
                 raise ValueError(f"the start {n} = {base[n]:g} lies outside the fit's bounds [{lo:g}, {hi:g}]")
         if not isinstance(target, Target):
@@ -174,9 +205,7 @@ class Problem:
                              f" {type(target).__name__} {target!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
-        if scene is not None and not isinstance(scene, Scene):
-            raise ValueError(f"scene must be a jaxca Scene (jaxca.scenes) or None, got {type(scene).__name__}")
-        return cls(target, scene or default_scene(), names, base, seed, None if sigma is None else float(sigma))
+        return cls(target, scene, names, base, seed, None if sigma is None else float(sigma), box)
 
     # ---------------------------------------------------------------- x and the exact CA's parameters
 
@@ -187,8 +216,14 @@ class Problem:
 
     @property
     def bounds(self):
-        """``(lo, hi)``, float64 ``(n,)`` each: the box of :data:`BOUNDS` over the fitted coefficients."""
-        return tuple(np.array([BOUNDS[n][i] for n in self.names]) for i in (0, 1))
+        """``(lo, hi)``, float64 ``(n,)`` each: the box over the fitted coefficients (:attr:`box`)."""
+        box = self.box or BOUNDS
+        return tuple(np.array([box[n][i] for n in self.names]) for i in (0, 1))
+
+    @property
+    def held(self) -> dict:
+        """The coefficients the fit holds, ``{name: value}`` (static and dynamic; not sigma)."""
+        return {n: v for n, v in self.base.items() if n in MU_NAMES and n not in self.names}
 
     def params(self, x) -> Friction:
         """The friction coefficients at ``x`` (fitted values in ``names`` order), the held ones from ``base``."""
@@ -211,11 +246,11 @@ class Problem:
 
     def to_theta(self, x) -> np.ndarray:
         """Sigmoid coordinates of ``x`` (:func:`from_mu`), float64 ``(n,)``."""
-        return from_mu(dict(zip(self.names, x)), self.names)
+        return from_mu(dict(zip(self.names, x)), self.names, self.box)
 
     def from_theta(self, theta) -> dict:
         """``{name: mu}`` at sigmoid coordinates ``theta`` (:func:`to_mu`; jnp on jax arrays, differentiable)."""
-        return to_mu(theta, self.names)
+        return to_mu(theta, self.names, self.box)
 
     # ---------------------------------------------------------------- the exact CA
 

@@ -35,7 +35,8 @@ GRID_POINTS = 401
 """Grid points per coefficient for the projection (a step of 0.0035 in mu over the box 0.1 to 1.5)."""
 
 
-def one_cell_range(mu, jac, crest, sem, target, names, *, fit_sem=None, tol_mm=CELL_MM, points=GRID_POINTS) -> dict:
+def one_cell_range(mu, jac, crest, sem, target, names, *, fit_sem=None, bounds=None, tol_mm=CELL_MM,
+                   points=GRID_POINTS) -> dict:
     """The one-cell range of each fitted coefficient (module docstring).
 
     Args:
@@ -46,6 +47,7 @@ def one_cell_range(mu, jac, crest, sem, target, names, *, fit_sem=None, tol_mm=C
       fit_sem: the sem of the crest the fit chose mu on, for ``se`` (default ``sem``).
       target: a :class:`calibrate.targets.Target`.
       names: the fitted coefficients.
+      bounds: ``{name: (lo, hi)}``, the fit's box (default :data:`calibrate.fit.problem.BOUNDS`).
 
     Returns:
       ``{name: {"low", "high", "identified", "se"}}`` (``low``/``high`` ``None`` when
@@ -56,7 +58,8 @@ def one_cell_range(mu, jac, crest, sem, target, names, *, fit_sem=None, tol_mm=C
     c, s = np.asarray(crest, np.float64), np.asarray(sem, np.float64)
     t = np.array([target.width_mm, target.height_mm])
     x0 = np.array([mu[n] for n in names], np.float64)
-    axes = [np.linspace(*BOUNDS[n], points) for n in names]
+    box = bounds or BOUNDS
+    axes = [np.linspace(*box[n], points) for n in names]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
     pred = c[None, :] + (grid - x0[None, :]) @ jac.T
     ok = np.all(np.abs(pred - t[None, :]) + 2 * s[None, :] <= tol_mm, axis=1)
@@ -65,7 +68,7 @@ def one_cell_range(mu, jac, crest, sem, target, names, *, fit_sem=None, tol_mm=C
     cov = pinv @ np.diag(s_fit ** 2) @ pinv.T
     out = {"tol_mm": float(tol_mm), "jacobian": {n: jac[:, i].tolist() for i, n in enumerate(names)}}
     for i, n in enumerate(names):
-        lo, hi = BOUNDS[n]
+        lo, hi = box[n]
         if not ok.any():
             out[n] = {"low": None, "high": None, "identified": False, "se": None}
             continue
