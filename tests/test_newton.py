@@ -84,10 +84,10 @@ def test_one_cell_range_of_a_linear_crest_is_the_analytic_interval():
 
 @pytest.mark.slow
 def test_synthetic_target_on_the_small_3d_scene_is_recovered_within_one_cell_and_its_range_holds_the_truth():
-    """Issue 17's synthetic check: a target made by the exact disordered 3D CA at TRUTH, fitted from the measured mu."""
+    """A target made by the exact disordered 3D CA at TRUTH (static friction), fitted from the measured mu."""
     ev = crest_at(Friction(**TRUTH, sigma=0.2), seeds=64, seed=99, scene=SMALL3)
     target = Target(float(ev["width_mm"][0]), float(ev["height_mm"][0]))
-    r = newton_fit(target, scene=SMALL3, validate_seeds=64, progress=False)
+    r = newton_fit(target, "static", scene=SMALL3, validate_seeds=64, progress=False)
     assert r.method == "newton" and r.mu["disorder"] == 0.2 and r.exact["seeds"] == 64
     assert abs(r.exact["error_mm"]["width"]) <= 3.5 and abs(r.exact["error_mm"]["height"]) <= 3.5
     g = r.uncertainty["mu_grain"]
@@ -101,6 +101,23 @@ def test_synthetic_target_on_the_small_3d_scene_is_recovered_within_one_cell_and
     steps = np.diff([0] + r.iteration_members)
     assert set(steps) <= {12, 40} and steps[0] == 12 and steps[-1] == 40
     assert list(steps) == sorted(steps)  # once near, for good
+
+
+@pytest.mark.slow  # a small 3D fit of about 30 s (the default tier's budget)
+def test_a_synthetic_dynamic_pair_is_recovered_with_the_static_coefficients_held():
+    """Target made at mu_grain_dynamic 0.5 with the measured static mu held (small 3D scene, sigma 0.2): the
+    default fit (the dynamic coefficients) lands within a cell, its range of mu_grain_dynamic holds the truth,
+    and mu_floor_dynamic, which the small pile's crest does not move, is reported at its static value."""
+    truth = Friction(mu_grain_dynamic=0.5, sigma=0.2)
+    ev = crest_at(truth, seeds=64, seed=99, scene=SMALL3)
+    target = Target(float(ev["width_mm"][0]), float(ev["height_mm"][0]))
+    r = newton_fit(target, scene=SMALL3, validate_seeds=64, progress=False)
+    assert r.mu["mu_grain"] == 0.9 and r.mu["mu_floor"] == 0.43  # held at the measured values
+    assert abs(r.exact["error_mm"]["width"]) <= 3.5 and abs(r.exact["error_mm"]["height"]) <= 3.5
+    g, f = r.uncertainty["mu_grain_dynamic"], r.uncertainty["mu_floor_dynamic"]
+    assert g["identified"] and g["low"] <= 0.5 <= g["high"] and g["high"] <= 0.9
+    assert not f["identified"] and r.mu["mu_floor_dynamic"] == 0.43  # not identified: at its static value
+    assert r.trajectory[0].mu == {"mu_grain_dynamic": 0.45, "mu_floor_dynamic": 0.215}  # searched from half
 
 
 @pytest.mark.parametrize("argv, method, dim, seeds, vseeds", [
@@ -122,6 +139,9 @@ def test_the_main_job_defaults_to_the_3d_newton_fit(argv, method, dim, seeds, vs
     (["--method", "grid", "--tau-start", "0.1"], "relaxed or score option"),
     (["--disorder", "-1"], "disorder"),
     (["--method", "score", "--disorder", "0.2"], "--disorder"),
+    (["--method", "relaxed", "--dim", "2", "--fit", "dynamic"], "static friction only"),
+    (["--fit", "mu_wall_dynamic"], "no walls"),
+    (["--fit", "tau"], "cannot fit 'tau'"),
 ])
 def test_newton_flags_are_checked_before_any_work(argv, msg, capsys):
     assert main(["fit", "--quiet", *argv]) == 2
@@ -132,7 +152,8 @@ def test_newton_flags_are_checked_before_any_work(argv, msg, capsys):
 @pytest.mark.slow  # two small 3D fits through the command line: about 40 s (the default tier's 8-minute budget)
 def test_cli_writes_the_one_cell_range_and_the_comparison_with_the_measured_mu(tmp_path, capsys):
     out = tmp_path / "o"
-    assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4", "--out", str(out)]) == 0
+    assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4", "--fit", "static", "--out",
+                 str(out)]) == 0
     text = capsys.readouterr().out
     assert "one-cell range" in text and "against the measured mu" in text
     # 155 x 30 mm is out of the small pile's reach (17.5 mm high): no mu gets within a cell, and it says so
@@ -141,10 +162,14 @@ def test_cli_writes_the_one_cell_range_and_the_comparison_with_the_measured_mu(t
     # a target the small pile meets at the start: the crest moves by less than a cell over the box, so neither
     # coefficient is identified, and the line beside mu says so
     assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "16", "--target-width-mm", "45.3",
-                 "--target-height-mm", "12.5"]) == 0
+                 "--target-height-mm", "12.5", "--fit", "static"]) == 0
     text = capsys.readouterr().out
     assert "mu_floor 0.430 vs 0.43 (+0.000, not identified by the crest)" in text
     assert "mu_floor: 0.100 to 1.500, reaching the fit's bound: not identified by the crest" in text
+    # the default: the dynamic coefficients, the static ones held and said so
+    assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4"]) == 0
+    text = capsys.readouterr().out
+    assert "dynamic friction: mu_grain_dynamic" in text and "held: mu_grain 0.9 (measured, Table 4)" in text
     d = json.loads((out / "fit.json").read_text())
     assert d["method"] == "newton" and d["dim"] == 3 and d["mu"]["disorder"] == 0.2
     assert set(d["uncertainty"]) >= {"mu_grain", "mu_floor", "jacobian", "tol_mm"}

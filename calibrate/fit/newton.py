@@ -226,9 +226,11 @@ class NewtonSolver(Solver):
 
     def final(self, problem, s: NewtonState, rows) -> Final:
         """The best iterate, where a coefficient the crest does not measurably move (its Jacobian column is 0 at
-        95 % there) is put back to its start: it is not identified, so it keeps the value it was held at
-        rather than one a noisy early step gave it."""
+        95 % there) is put at its held value (:attr:`Problem.unidentified`: a static coefficient's start, a
+        dynamic coefficient's static value): it is not identified, so it keeps the value it is held at
+        rather than one a search step gave it."""
         x = np.array(s.best.x, np.float64)
         flat = ~np.any(s.best.jac, axis=0)
-        x[flat] = problem.x0[flat]
+        held = problem.x0 if problem.unidentified is None else problem.unidentified
+        x[flat] = held[flat]
         return Final(x, jacobian=s.best.jac, fit_sem=s.best.sem, stop=s.stop)

@@ -162,6 +162,7 @@ class Problem:
     seed: int  # base seed: the search's keys; validation seed + 1
     sigma: float | None = None  # the exact CA's friction disorder width; None: the paper's rule
     box: dict | None = None  # {name: (lo, hi)} of the fitted coefficients (default BOUNDS)
+    unidentified: np.ndarray | None = None  # (n,) where a coefficient the crest does not move is reported
 
     @classmethod
     def make(cls, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, scene=None, seed=0, sigma=None,
@@ -169,7 +170,9 @@ class Problem:
         """The problem, every argument checked (``ValueError``, one line).
 
         ``start``: coefficients to start from (the paper's measured mu where
-        silent; a dynamic coefficient starts at its static one); with
+        silent; a fitted dynamic coefficient starts at half its static one,
+        and is reported at the static one if the crest does not identify
+        it: :attr:`unidentified`); with
         ``bounded`` it must lie inside the box (:data:`BOUNDS`, a dynamic
         coefficient's capped at its static one).  ``names``: the fitted
         coefficients, or ``"static"`` / ``"dynamic"`` (:data:`FIT`).
@@ -187,9 +190,11 @@ class Problem:
             raise ValueError(f"start names {unknown}; a start gives only {list(MU_NAMES)} (the disorder is its own"
                              " argument, sigma)")
         base = dict(MEASURED_MU, **(start or {}))
-        dynamic = [d for d in DYNAMIC if d in names or d in base]
-        for d in dynamic:  # a dynamic coefficient starts at its static one: no dynamic friction yet
-            base.setdefault(d, base[d[:-len("_dynamic")]])
+        unmoved = {n: base[n] for n in names if n in base}
+        for d in DYNAMIC:
+            if d in names:  # unidentified, it is the static coefficient (no dynamic friction); searched from half
+                unmoved[d] = base[d[:-len("_dynamic")]]
+                base.setdefault(d, 0.5 * unmoved[d])
         Friction(**base).check()
         if sigma is not None:
             check_field("sigma", sigma)
@@ -205,7 +210,8 @@ class Problem:
                              f" {type(target).__name__} {target!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
-        return cls(target, scene, names, base, seed, None if sigma is None else float(sigma), box)
+        return cls(target, scene, names, base, seed, None if sigma is None else float(sigma), box,
+                   np.array([unmoved[n] for n in names], np.float64))
 
     # ---------------------------------------------------------------- x and the exact CA's parameters
 
