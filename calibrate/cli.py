@@ -21,6 +21,7 @@ from calibrate.report import build_report, summary_md
 from calibrate.targets import Target
 from jaxca.cli_common import OneLineParser, add_report_flags, report_job, run_main, seed
 from jaxca.engine.memory import check_fits
+from jaxca.lattice import CELL_MM
 from jaxca.outputs import prepare_dir, write_atomic, write_json
 from jaxca.paper import CREST_MM, MEASURED_MU
 from jaxca.coefficients import Friction
@@ -428,6 +429,8 @@ def _text(args, out) -> str:
     def said(n):  # what the one-cell range says of coefficient n, if anything
         if n not in rng or rng[n]["identified"]:
             return ""
+        if not any(rng["jacobian"][n]):
+            return ", not identified: the crest does not move with it"
         return ", no mu gets the crest within one cell" if rng[n]["low"] is None else ", not identified by the crest"
 
     static = [n for n in fitted if n in MEASURED_MU]
@@ -447,6 +450,14 @@ def _text(args, out) -> str:
     if out.get("uncertainty"):
         lines.append("  one-cell range (the Jacobian and the validation's sem; docs: calibrate/fit/uncertainty.py):")
         lines += ["    " + ln for ln in range_text(out["uncertainty"], fitted).splitlines()]
+    err = out["exact"]["error_mm"]
+    if max(abs(err["width"]), abs(err["height"])) <= CELL_MM:
+        lines.append(f"  within one cell ({CELL_MM:g} mm) of the target on both numbers")
+    else:
+        far = " and ".join(f"the {q} by {v:+.2f} mm" for q, v in err.items() if abs(v) > CELL_MM)
+        hint = ("; at the held static mu no dynamic pair reaches it (docs/friction-model.md section 13), --fit static"
+                " fits the static coefficients" if any(n.endswith("_dynamic") for n in fitted) else "")
+        lines.append(f"  NOT within one cell ({CELL_MM:g} mm) of the target: {far}{hint}")
     if out.get("members_to_one_cell") is not None:
         lines.append(f"  the search's crest was first within one cell after {out['members_to_one_cell']} exact members")
     if out.get("stop"):

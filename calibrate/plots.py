@@ -33,7 +33,11 @@ def plot_fit(result, target, path):
     for n in names:
         ax.plot(it, [row.mu[n] for row in result.trajectory], "o-", ms=3, label=n)
     for j, n in enumerate(names):
-        ax.axhline(MEASURED_MU[n], color=f"C{j}", lw=1, ls=":", label=f"{n} measured (Table 4)")
+        if n in MEASURED_MU:
+            ax.axhline(MEASURED_MU[n], color=f"C{j}", lw=1, ls=":", label=f"{n} measured (Table 4)")
+        else:  # a dynamic coefficient: its static one, which the fit held
+            static = n[:-len("_dynamic")]
+            ax.axhline(result.mu[static], color=f"C{j}", lw=1, ls=":", label=f"{static} (static, held)")
         r = (result.uncertainty or {}).get(n)
         if r and r["low"] is not None:
             ax.axhspan(r["low"], r["high"], color=f"C{j}", alpha=0.15,

@@ -269,27 +269,52 @@ print(f"{ev['members']} members in one run, {ev['wall_s']:.1f} s (compile includ
 
 NOTEBOOKS["04_calibration"] = [
     md("""
-# 04 - Calibration: the 3D gradient fit, its uncertainty, and the baselines
+# 04 - Calibration: dynamic friction, the 3D gradient fit, its uncertainty, and the baselines
 
-The main job (`make run`, `python -m calibrate fit`) fits mu_grain and mu_floor of the
-3D friction rule with quenched friction disorder (sigma 0.2, fixed) to the measured
-155 x 30 mm crest. The paper's deterministic threshold makes the crest a staircase in
-mu; the disorder makes it move smoothly, so a gradient means something
-(`docs/friction-model.md` section 11).
+The main job (`make run`, `python -m calibrate fit`) holds the static coefficients at the
+measured mu (0.9 grain on grain, 0.43 on the floor; Table 4) and fits the **dynamic**
+ones, which hold a grain in motion (`docs/friction-model.md` section 13), to the measured
+155 x 30 mm crest, on the 3D friction rule with quenched friction disorder (sigma 0.2,
+fixed; section 11). `--fit static` fits the static coefficients instead.
 
-The fit is **Gauss-Newton on the exact CA**: each iteration runs the current mu and
+The fit is **Gauss-Newton on the exact CA**: each iteration runs the current point and
 finite-difference points 0.05 around it in one compiled ensemble with common random
-numbers, so the crest and its Jacobian both come from the exact CA (near the fit, the
-central difference that `calibrate gradcheck` verified; forward steps on half the members
-while the trust region still clips the step). optax clips the step to the trust region.
-The fitted mu is then judged on the exact CA with fresh seeds, and its **one-cell
-range** is the set of mu whose linearised crest stays within one cell of the target,
-two sem inside (`calibrate/fit/uncertainty.py`).
-
-With `FULL = False` the notebook fits the small 3D scene to a synthetic crest made by
-the exact CA at a known mu, so you can see whether the range holds the truth;
-`FULL = True` fits the rice pipe to the measured 155 x 30 mm (about 5 minutes)."""),
+numbers, so the crest and its Jacobian both come from the exact CA. optax clips the step
+to the trust region. The fitted point is then judged on the exact CA with fresh seeds,
+and its **one-cell range** is the set of coefficients whose linearised crest stays within
+one cell of the target, two sem inside (`calibrate/fit/uncertainty.py`)."""),
     code(SETUP),
+    md("""
+## The two coefficients on the tilted plane
+
+A layer at rest starts to slide at atan(mu_static); a layer already sliding keeps sliding
+above atan(mu_dynamic) and stops below it. Between the two angles it shows hysteresis."""),
+    code('''
+from jaxca.rules import with_dynamic
+from jaxca.tilt import tilt_angles
+
+fr = Friction(mu_floor=0.6, mu_floor_dynamic=0.3)
+out = tilt_angles(FRICTION, fr)
+print(f"onset {out['onset_deg']:.2f} deg (atan 0.6 = {out['atan_mu_deg']:.2f}); stop {out['stop_deg']:.2f} deg"
+      f" (atan 0.3 = {out['atan_mu_dynamic_deg']:.2f})")
+tilt = scenes.tilt()
+between = {"friction": fr, "tilt_deg": 24.0}
+rest = simulate(tilt, with_dynamic(FRICTION), seeds=1, params=between, max_steps=4)
+going = simulate(tilt, with_dynamic(FRICTION), seeds=1, params=between, max_steps=4, moving=tilt.init)
+fig, axes = plt.subplots(1, 3, figsize=(11, 1.8), constrained_layout=True)
+for ax, occ, title in zip(axes, (tilt.init, rest.occ[0], going.occ[0]),
+                          ("start", "at rest, 4 steps at 24 deg", "set moving, 4 steps at 24 deg")):
+    ax.imshow(occ, origin="lower", cmap="Greys", interpolation="nearest")
+    ax.set_title(title, fontsize=9)
+    ax.set_yticks([])
+plt.show()'''),
+    md("""
+## The fit
+
+With `FULL = False` the notebook fits the small 3D scene to a synthetic crest made by the
+exact CA at a known dynamic coefficient (static ones held at the measured values), so you
+can see whether the range holds the truth; `FULL = True` fits the rice pipe to the
+measured 155 x 30 mm (about 5 minutes)."""),
     code('''
 from calibrate.judge import crest_at, default_scene, small_scene
 from calibrate.fit import SIGMA, as_friction, grid_fit, newton_fit
@@ -301,72 +326,76 @@ if FULL:
     scene, target, truth = default_scene(3), EXPERIMENT, None
 else:
     scene = small_scene(3)
-    truth = {"mu_grain": 0.62, "mu_floor": 0.43}
+    truth = {"mu_grain_dynamic": 0.5}
     made = crest_at(Friction(**truth, sigma=SIGMA), seeds=64, seed=99, scene=scene)
     target = Target(float(made["width_mm"][0]), float(made["height_mm"][0]))
 print(f"scene {scene.shape}, {scene.n_grains} grains; target {target.width_mm:.2f} x {target.height_mm:.2f} mm;"
       f" truth {truth}; sigma {SIGMA}")'''),
     code('''
-r = newton_fit(target, scene=scene, validate_seeds=64, progress=False)
+names = ("mu_grain_dynamic", "mu_floor_dynamic")
+r = newton_fit(target, names, scene=scene, validate_seeds=64, progress=False)
 display(Image(filename=plot_fit(r, target, "fit_newton.png")))
 e = r.exact
-print(f"newton: mu_grain {r.mu['mu_grain']:.3f}, mu_floor {r.mu['mu_floor']:.3f} after {r.iterations} iterations"
+print(f"newton: mu_grain_dynamic {r.mu['mu_grain_dynamic']:.3f}, mu_floor_dynamic {r.mu['mu_floor_dynamic']:.3f}"
+      f" (held: mu_grain {r.mu['mu_grain']}, mu_floor {r.mu['mu_floor']}) after {r.iterations} iterations"
       f" ({r.stop or 'budget used'})")
 print(f"exact CA at the fit ({e['seeds']} fresh seeds): {e['width_mm']['mean']:.2f} +- {e['width_mm']['sem']:.2f} x"
       f" {e['height_mm']['mean']:.2f} +- {e['height_mm']['sem']:.2f} mm; error {e['error_mm']['width']:+.2f} /"
       f" {e['error_mm']['height']:+.2f} mm")
-print(range_text(r.uncertainty, ("mu_grain", "mu_floor")))
+print(range_text(r.uncertainty, names))
 print(f"{r.members} exact member-runs ({r.members_to_one_cell} until the search crest was within one cell),"
       f" {r.wall_s:.1f} s")'''),
     md("""
 ## Is the range right? A profile of the exact crest
 
 The range comes from a straight line through the fit. The profile below runs the exact
-CA along mu_grain around the fit (mu_floor held), with the target and one cell marked:
-where the measured crest leaves the band is where the range should end. mu_floor's
-range reaches both bounds of the box: the crest does not move by a cell over the
-whole box, so the crest does not identify mu_floor (in 3D it barely moves the
-deposit at all)."""),
+CA along mu_grain_dynamic around the fit, with the target and one cell marked: where the
+measured crest leaves the band is where the range should end. mu_floor_dynamic's range
+reaches both bounds of its box: the crest does not move by a cell over it (the base of
+the pile does not slide), so it is not identified and is reported at its static value."""),
     code('''
-g = r.uncertainty["mu_grain"]
-if g["low"] is None:  # no mu keeps the crest within one cell: profile around the fit instead
-    g = dict(g, low=r.mu["mu_grain"], high=r.mu["mu_grain"])
-xs = np.linspace(max(0.1, g["low"] - 0.1), min(1.5, g["high"] + 0.1), 7)
-prof = crest_at(as_friction([r.mu]).at(0).replace(mu_grain=xs), seeds=32 if FULL else 16, seed=5, scene=scene)
+g = r.uncertainty["mu_grain_dynamic"]
+if g["low"] is None:  # no value keeps the crest within one cell: profile around the fit instead
+    g = dict(g, low=r.mu["mu_grain_dynamic"], high=r.mu["mu_grain_dynamic"])
+xs = np.linspace(max(0.05, g["low"] - 0.1), min(0.9, g["high"] + 0.1), 7)
+prof = crest_at(as_friction([r.mu]).at(0).replace(mu_grain_dynamic=xs), seeds=32 if FULL else 16, seed=5,
+                scene=scene)
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
 for ax, q, t in zip(axes, ("width", "height"), (target.width_mm, target.height_mm)):
     ax.errorbar(xs, prof[f"{q}_mm"], yerr=2 * prof[f"{q}_sem"], fmt="o-", ms=3, label="exact CA (+-2 sem)")
     ax.axhspan(t - CELL_MM, t + CELL_MM, color="0.85", label="target +- one cell")
-    ax.axvspan(g["low"], g["high"], color="C2", alpha=0.2, label="one-cell range of mu_grain")
+    ax.axvspan(g["low"], g["high"], color="C2", alpha=0.2, label="one-cell range of mu_grain_dynamic")
     if truth:
-        ax.axvline(truth["mu_grain"], color="k", ls=":", label="true mu_grain")
-    ax.set_xlabel("mu_grain")
+        ax.axvline(truth["mu_grain_dynamic"], color="k", ls=":", label="true mu_grain_dynamic")
+    ax.set_xlabel("mu_grain_dynamic")
     ax.set_ylabel(f"crest {q} (mm)")
     ax.legend(fontsize=7)
 plt.show()'''),
     md("""
 ## Against the gradient-free baseline, on the same target
 
-The grid search runs the same exact disordered CA. What matters is the exact crest
-error against the exact member-runs each method spent (the validation not counted)."""),
+The grid search runs the same exact disordered CA on the same two coefficients. What
+matters is the exact crest error against the exact member-runs each method spent (the
+validation not counted)."""),
     code('''
-gr = grid_fit(target, scene=scene, points=5, rounds=2, seeds=2 if FULL else 8, validate_seeds=64,
+gr = grid_fit(target, names, scene=scene, points=5, rounds=2, seeds=2 if FULL else 8, validate_seeds=64,
               sigma=SIGMA, progress=False)
 for name, res in (("newton", r), ("grid", gr)):
     e = res.exact
-    print(f"{name:7s} mu_grain {res.mu['mu_grain']:.3f}, mu_floor {res.mu['mu_floor']:.3f}: exact error"
-          f" {e['error_mm']['width']:+.2f} / {e['error_mm']['height']:+.2f} mm; {res.members - e['seeds']} search"
-          f" member-runs (first within one cell after {res.members_to_one_cell}); {res.wall_s:.1f} s")
-summary = os.path.join(ROOT, "docs", "calibration", "summary3d.json")
-if os.path.exists(summary):
-    print("\\nfull size, the rice pipe to 155 x 30 mm (docs/calibration/run3d.py):")
-    for name, d in json.load(open(summary)).items():
-        if "exact" not in d:  # the profile and sigma entries are not fits
-            continue
-        e = d["exact"]
-        print(f"{name:22s} error {e['error_mm']['width']:+5.1f} / {e['error_mm']['height']:+5.1f} mm,"
-              f" {d['ensemble_members']:4d} member-runs, first within one cell after {d['members_to_one_cell']},"
-              f" {d['wall_s']:.0f} s")'''),
+    print(f"{name:7s} mu_grain_dynamic {res.mu['mu_grain_dynamic']:.3f}: exact error {e['error_mm']['width']:+.2f} /"
+          f" {e['error_mm']['height']:+.2f} mm; {res.members - e['seeds']} search member-runs (first within one"
+          f" cell after {res.members_to_one_cell}); {res.wall_s:.1f} s")'''),
+    md("""
+## The rice pipe: no dynamic pair reaches the measured crest
+
+At the measured static coefficients the 3D crest against the two dynamic ones
+(`docs/dynamic/map.py`, 4 members a point) reaches the width, but its height stays at 35
+mm or more, 5 mm above 30 mm: no pair is within one cell. `docs/friction-model.md`
+section 13 measures why, and the main job reports it."""),
+    code('''
+path = os.path.join(ROOT, "docs", "dynamic", "map.png")
+if os.path.exists(path):
+    display(Image(filename=path))'''),
 ]
 
 NOTEBOOKS["05_error_vs_runtime"] = [

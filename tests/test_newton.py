@@ -167,8 +167,9 @@ def test_cli_writes_the_one_cell_range_and_the_comparison_with_the_measured_mu(t
     assert "mu_floor 0.430 vs 0.43 (+0.000, not identified by the crest)" in text
     assert "mu_floor: 0.100 to 1.500, reaching the fit's bound: not identified by the crest" in text
     # the default: the dynamic coefficients, the static ones held and said so
-    assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4"]) == 0
+    assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4", "--out", str(tmp_path / "d")]) == 0
     text = capsys.readouterr().out
+    assert (tmp_path / "d" / "fit.png").stat().st_size > 10_000
     assert "dynamic friction: mu_grain_dynamic" in text and "held: mu_grain 0.9 (measured, Table 4)" in text
     d = json.loads((out / "fit.json").read_text())
     assert d["method"] == "newton" and d["dim"] == 3 and d["mu"]["disorder"] == 0.2
