@@ -13,3 +13,21 @@ import pytest  # noqa: E402
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def compiles_once():
+    """``check(scene, rule, frictions, **simulate_kwargs)``: every coefficient set runs on one compilation.
+
+    The scene must be one no other test runs, so that its runner starts with no compilation; the check
+    fails if any set (other values, other shapes of a field) compiles the runner again.
+    """
+    from jaxca import engine, simulate
+
+    def check(scene, rule, frictions, **kw):
+        run = engine.dense_runner(scene, rule)
+        for friction in frictions:
+            simulate(scene, rule, seeds=2, params={"friction": friction}, **kw)
+        assert run._cache_size() == 1
+
+    return check

@@ -128,14 +128,9 @@ def test_disorder_removes_the_staircase_in_mu_grain():
     assert rise <= 0 and jump <= 0  # disorder: smooth and monotone
 
 
-def test_changing_disorder_does_not_recompile():
-    sc = scenes.cylinder(9, 6, margin=11)  # a runner of its own: no other test's shapes in its cache
-    run = engine.dense_runner(sc, FRICTION_DISORDER)
-    simulate(sc, FRICTION_DISORDER, seeds=2, params={"friction": Friction(sigma=0.1)})
-    n = run._cache_size()
-    simulate(sc, FRICTION_DISORDER, seeds=2, params={"friction": Friction(mu_grain=0.6, sigma=0.7)})
-    simulate(sc, FRICTION_DISORDER, seeds=2, params={"friction": Friction(sigma=np.array([0.0, 2.0]))})
-    assert run._cache_size() == n == 1
+def test_changing_disorder_does_not_recompile(compiles_once):
+    compiles_once(scenes.cylinder(9, 6, margin=11), FRICTION_DISORDER,  # a runner of its own
+                  [Friction(sigma=0.1), Friction(mu_grain=0.6, sigma=0.7), Friction(sigma=np.array([0.0, 2.0]))])
 
 
 @pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), 3.5])

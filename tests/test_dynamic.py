@@ -119,14 +119,10 @@ def test_static_rules_carry_no_motion_plane():
     assert out.moving.shape == SMALL.shape and out.moving.dtype == bool
 
 
-def test_changing_a_dynamic_coefficient_does_not_recompile():
-    sc = scenes.cylinder(9, 6, margin=9)  # a runner of its own
-    run = engine.dense_runner(sc, DYNAMIC)
-    simulate(sc, DYNAMIC, seeds=2, params={"friction": Friction(mu_grain_dynamic=0.5)})
-    n = run._cache_size()
-    simulate(sc, DYNAMIC, seeds=2, params={"friction": Friction(mu_grain_dynamic=0.2, mu_floor_dynamic=0.1)})
-    simulate(sc, DYNAMIC, seeds=2, params={"friction": Friction(mu_floor_dynamic=np.array([0.1, 0.3]))})
-    assert run._cache_size() == n == 1
+def test_changing_a_dynamic_coefficient_does_not_recompile(compiles_once):
+    compiles_once(scenes.cylinder(9, 6, margin=9), DYNAMIC,  # a runner of its own
+                  [Friction(mu_grain_dynamic=0.5), Friction(mu_grain_dynamic=0.2, mu_floor_dynamic=0.1),
+                   Friction(mu_floor_dynamic=np.array([0.1, 0.3]))])
 
 
 @pytest.mark.parametrize("bad, word", [

@@ -143,14 +143,9 @@ def test_crest_is_monotone_in_mu(name, values, fixed):
     assert r["width_mm"]["mean"][0] > r["width_mm"]["mean"][-1] + 3.5
 
 
-def test_changing_mu_does_not_recompile():
-    sc = scenes.cylinder(9, 6, margin=13)  # a scene no other test runs: its runner starts with no compilation
-    run = engine.dense_runner(sc, FRICTION)
-    simulate(sc, FRICTION, seeds=2, params=MEASURED)
-    n = run._cache_size()
-    simulate(sc, FRICTION, seeds=2, params={"friction": Friction(0.5, 0.2, 3.0)})
-    simulate(sc, FRICTION, seeds=2, params={"friction": Friction(mu_floor=np.array([0.1, 0.9]))})
-    assert run._cache_size() == n == 1
+def test_changing_mu_does_not_recompile(compiles_once):
+    compiles_once(scenes.cylinder(9, 6, margin=13), FRICTION,  # a scene no other test runs
+                  [MEASURED["friction"], Friction(0.5, 0.2, 3.0), Friction(mu_floor=np.array([0.1, 0.9]))])
 
 
 @pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf")])

@@ -245,14 +245,9 @@ def test_trains_and_carried_stacks_never_put_two_grains_in_one_cell(pile_among_s
     assert total_heads > 0 and total_followers > 0  # slides happened, and trains or stacks came along
 
 
-def test_changing_mu_does_not_recompile():
-    sc = scenes.cylinder3d(diameter=5, height=4, margin=5)  # a scene of its own: its runner starts empty
-    run = engine.dense_runner(sc, FRICTION3D)
-    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"friction": Friction(mu_grain=0.5)})
-    n = run._cache_size()
-    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"friction": Friction(0.7, 0.2)})
-    simulate(sc, FRICTION3D, seeds=2, max_steps=5, params={"friction": Friction(mu_floor=np.array([0.1, 0.9]))})
-    assert run._cache_size() == n == 1
+def test_changing_mu_does_not_recompile(compiles_once):
+    compiles_once(scenes.cylinder3d(diameter=5, height=4, margin=5), FRICTION3D,  # a scene of its own
+                  [Friction(mu_grain=0.5), Friction(0.7, 0.2), Friction(mu_floor=np.array([0.1, 0.9]))], max_steps=5)
 
 
 def test_tilt_and_glued_are_refused_in_3d():
