@@ -10,11 +10,12 @@ from dataclasses import fields
 import numpy as np
 
 from calibrate import bench, landscape
-from calibrate.judge import crest_at, default_scene, rule_for, small_scene
+from calibrate.judge import SIGMA, crest_at, default_scene, rule_for, small_scene
 from calibrate.fit import CONFIGS, SettingError, reachability_warning, setup, solve
 from calibrate.fit.methods import DEFAULT_FIT
 from calibrate.fit.problem import fit_names
 from calibrate.fit.uncertainty import range_text
+from calibrate.estimators.gradcheck import DEFAULTS as GC_DEFAULTS
 from calibrate.estimators.gradcheck import check_settings, estimators, gradient_check, plot_check, table
 from calibrate.plots import plot_fit
 from calibrate.report import build_report, summary_md
@@ -81,12 +82,12 @@ def build_parser():
                         " disordered CA", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     gc.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2: the calibration scene on a 3 x 3 grid;"
                     " 3: the small 3D scene at 4 points")
-    gc.add_argument("--disorder", type=float, default=0.2, metavar="SIGMA", help="quenched friction disorder"
+    gc.add_argument("--disorder", type=float, default=SIGMA, metavar="SIGMA", help="quenched friction disorder"
                     " width of the exact CA (> 0)")
-    gc.add_argument("--h", type=float, default=0.05, help="finite-difference half step in mu")
-    gc.add_argument("--batch", type=int, default=128, help="reference: members added per round")
-    gc.add_argument("--max-seeds", type=int, default=512, help="reference: most members per point (an entry"
-                    " under 3 sem there is not scored)")
+    gc.add_argument("--h", type=float, default=GC_DEFAULTS["h"], help="finite-difference half step in mu")
+    gc.add_argument("--batch", type=int, default=GC_DEFAULTS["batch"], help="reference: members added per round")
+    gc.add_argument("--max-seeds", type=int, default=GC_DEFAULTS["max_seeds"], help="reference: most members per"
+                    " point (an entry under 3 sem there is not scored)")
     gc.add_argument("--only", default=None, help="comma-separated estimators to run (default: all of"
                     " fd_small, twin, pathwise, score, coupled)")
     gc.add_argument("--reuse", default=None, metavar="JSON", help="reuse the reference of an earlier"
@@ -455,8 +456,11 @@ def _text(args, out) -> str:
         lines.append(f"  within one cell ({CELL_MM:g} mm) of the target on both numbers")
     else:
         far = " and ".join(f"the {q} by {v:+.2f} mm" for q, v in err.items() if abs(v) > CELL_MM)
-        hint = ("; at the held static mu no dynamic pair reaches it (docs/friction-model.md section 13), --fit static"
-                " fits the static coefficients" if any(n.endswith("_dynamic") for n in fitted) else "")
+        main_job = (out.get("dim") == 3 and out["scene"]["shape"] == list(default_scene(3).shape)
+                    and (out["target"]["width_mm"], out["target"]["height_mm"]) == CREST_MM)
+        hint = ("; on the rice pipe no dynamic pair at the measured static mu reaches the measured crest"
+                " (docs/friction-model.md section 13); --fit static fits the static coefficients"
+                if main_job and any(n.endswith("_dynamic") for n in fitted) else "")
         lines.append(f"  NOT within one cell ({CELL_MM:g} mm) of the target: {far}{hint}")
     if out.get("members_to_one_cell") is not None:
         lines.append(f"  the search's crest was first within one cell after {out['members_to_one_cell']} exact members")

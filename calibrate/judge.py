@@ -18,6 +18,10 @@ from jaxca.sweeps import ensemble_crests
 
 DIMS = (2, 3)
 
+SIGMA = 0.2
+"""The friction disorder sigma of the main job's fit and of the gradient check, fixed (why: docs/friction-model.md
+section 12)."""
+
 
 def _check_dim(dim):
     if dim not in DIMS:

@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("--scene", choices=sorted(scenes.SCENES), default="cylinder",
                    help="cylinder: pipe-lift collapse (Fig. 9); hourglass: Figs. 2-3;"
-                        " tilt: onset angle of sliding on a tilted plane (friction rule);"
+                        " tilt: the angles at which a layer on a tilted plane starts and stops sliding (friction rule);"
                         " cylinder3d: the 71.5 x 50 mm pipe on a cubic lattice (moore3d, or friction3d with"
                         " --rule friction)")
     s.add_argument("--rule", choices=sorted(RULES), default="moore",
@@ -50,10 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tilt scene: grains on the plane (mu_floor, the default) or on glued grains (mu_grain)")
     s.add_argument("--tilt-layers", type=pos_int, default=None, help="tilt scene: layers of free grains (default 1)")
     s.add_argument("--max-steps", type=nonneg_int, default=None, help="step cap (default 2000; not for the tilt"
-                   " scene, which finds its angle by bisection)")
+                   " scene, which runs one lattice per angle)")
     s.add_argument("--backend", choices=("dense", "packed"), default=None,
                    help="dense: any rule, one bool per cell; packed: neumann and moore only, 32 seeds per"
-                        " uint32 word (30x dense at 1024 seeds; its own random stream); default dense")
+                        " uint32 word (its own random stream); default dense")
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PATH", default=None, help="write a PNG of one run and the mean occupancy")
     s.add_argument("--animate", metavar="PATH", default=None,
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Times the exact CA, its NumPy baselines and the relaxed model on this machine;"
                        " the end-to-end timing of the calibration is its own package's bench (docs/performance.md).",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    add_report_flags(b, "small ensembles and few steps, no sharding case (about 1 min)", "bench")
+    add_report_flags(b, "small ensembles and few steps, no sharding case", "bench")
     return p
 
 
@@ -207,7 +207,7 @@ def _check_flags(args):
         for f in ("plot", "animate", "seeds", "max_steps", "backend"):
             if getattr(args, f) is not None:
                 raise ValueError(f"--{f.replace('_', '-')} does not apply to the tilt scene (its result is one onset"
-                                 " angle, found by bisection on one lattice)")
+                                 " and one stop angle, from a grid of angles on one lattice)")
     friction = args.rule.startswith("friction")  # friction, or friction3d on the 3D scene
     for f in ("mu_grain", "mu_floor", "mu_wall", "disorder") + DYNAMIC:
         if getattr(args, f) is not None and not friction:
@@ -215,7 +215,7 @@ def _check_flags(args):
                              " read it")
 
     if args.scene == "tilt" and args.disorder is not None:
-        raise ValueError("--disorder is not available for the tilt scene (it measures one mu's onset angle)")
+        raise ValueError("--disorder is not available for the tilt scene (it measures the angles of one mu)")
 
 
 def _make_scene(args):

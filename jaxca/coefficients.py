@@ -122,8 +122,8 @@ class Friction:
                 check_field(name, getattr(self, name))
         for static, dynamic in zip(COEFFICIENTS, DYNAMIC):
             d = getattr(self, dynamic)
-            if d is not None:
-                s, d = np.broadcast_arrays(np.asarray(getattr(self, static), float), np.asarray(d, float))
+            if d is not None:  # compared as the engine runs them, in float32
+                s, d = np.broadcast_arrays(np.asarray(getattr(self, static), np.float32), np.asarray(d, np.float32))
                 if np.any(d > s):
                     i = np.flatnonzero((d > s).ravel())[0]
                     raise ValueError(f"{dynamic} must be at most {static} (dynamic friction never holds more than"

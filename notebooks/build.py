@@ -389,8 +389,8 @@ for name, res in (("newton", r), ("grid", gr)):
 ## The rice pipe: no dynamic pair reaches the measured crest
 
 At the measured static coefficients the 3D crest against the two dynamic ones
-(`docs/dynamic/run.py map`, 4 members a point) reaches the width, but its height stays at 35
-mm or more, 5 mm above 30 mm: no pair is within one cell. `docs/friction-model.md`
+(`docs/dynamic/run.py map`, 4 members a point) reaches the width, but where the diameter is near 155 mm
+its height is 35 mm or more, 5 mm above 30 mm: no pair is within one cell. `docs/friction-model.md`
 section 13 measures why, and the main job reports it."""),
     code('''
 path = os.path.join(ROOT, "docs", "dynamic", "map.png")

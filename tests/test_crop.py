@@ -10,7 +10,7 @@ import jaxca.engine.ensemble as ensemble
 from jaxca import Friction, scenes
 from jaxca.engine import settle, simulate
 from jaxca.rules import FRICTION, FRICTION3D_DISORDER, FRICTION_DISORDER, MOORE
-from jaxca.rules.friction import STOCHASTIC_FRICTION
+from jaxca.rules.friction import STOCHASTIC_FRICTION, with_dynamic
 
 
 @pytest.fixture
@@ -56,8 +56,10 @@ slow = pytest.mark.slow  # the friction rules' runners take seconds each to comp
     pytest.param(TALL, FRICTION_DISORDER, {"friction": Friction(mu_grain=0.5, sigma=0.3)}, False, marks=slow),
     pytest.param(TALL, STOCHASTIC_FRICTION, {"tau": 0.05}, False, marks=slow),
     pytest.param(LIFTED, FRICTION, None, True, marks=slow),
+    (TALL, with_dynamic(FRICTION_DISORDER),  # the (occ, moving) pair cropped together: in the default tier
+     {"friction": Friction(mu_grain=0.5, sigma=0.3, mu_grain_dynamic=0.2, mu_floor_dynamic=0.1)}, False),
 ], ids=["moore", "moore-lifted-pipe-stop-at-edge", "friction", "disorder", "stochastic",
-        "friction-lifted-pipe-stop-at-edge"])
+        "friction-lifted-pipe-stop-at-edge", "dynamic"])
 def test_crop_is_exact_2d(heights, scene, rule, params, stop_at_edge):
     a = simulate(scene, rule, seeds=6, seed=3, params=params, stop_at_edge=stop_at_edge)
     b = simulate(scene, rule, seeds=6, seed=3, params=params, stop_at_edge=stop_at_edge, crop=False)

@@ -83,10 +83,11 @@ def test_numpy_dynamic_friction3d_step_equals_jax():
 def test_dynamic_equal_to_static_is_the_static_rule_bit_for_bit(scene, static, kw):
     fr = Friction(mu_grain=0.5, mu_floor=0.3, mu_wall=0.4, **kw)
     a = simulate(scene, static, seeds=6, seed=2, params={"friction": fr}, max_steps=600)
-    b = simulate(scene, with_dynamic(static), seeds=6, seed=2, params={"friction": fr}, max_steps=600)
+    b = simulate(scene, with_dynamic(static), seeds=6, seed=2, params={"friction": fr}, max_steps=600, chunk=7)
     np.testing.assert_array_equal(a.occ, b.occ)
     np.testing.assert_array_equal(a.settle_step, b.settle_step)
-    assert a.steps == b.steps and a.all_settled
+    # the dynamic rule settles after two quiet steps (jaxca.engine.settle.quiet_steps): one more, moving nothing
+    assert b.steps == a.steps + 1 and a.all_settled and b.all_settled
     # ... and a lower dynamic coefficient does change the outcome (the plane is really read).
     c = simulate(scene, with_dynamic(static), seeds=6, seed=2, max_steps=600,
                  params={"friction": fr.replace(mu_grain_dynamic=0.2, mu_floor_dynamic=0.1)})

@@ -105,10 +105,10 @@ def test_synthetic_target_on_the_small_3d_scene_is_recovered_within_one_cell_and
 
 @pytest.mark.slow  # a small 3D fit of about 30 s (the default tier's budget)
 def test_a_synthetic_dynamic_pair_is_recovered_with_the_static_coefficients_held():
-    """Target made at mu_grain_dynamic 0.5 with the measured static mu held (small 3D scene, sigma 0.2): the
-    default fit (the dynamic coefficients) lands within a cell, its range of mu_grain_dynamic holds the truth,
-    and mu_floor_dynamic, which the small pile's crest does not move, is reported at its static value."""
-    truth = Friction(mu_grain_dynamic=0.5, sigma=0.2)
+    """Target made at the dynamic pair (0.5, 0.3) with the measured static mu held (small 3D scene, sigma 0.2):
+    the default fit (the dynamic coefficients) lands within a cell, its ranges hold the truth, and
+    mu_floor_dynamic, which the small pile's crest does not move, is reported at its static value."""
+    truth = Friction(mu_grain_dynamic=0.5, mu_floor_dynamic=0.3, sigma=0.2)
     ev = crest_at(truth, seeds=64, seed=99, scene=SMALL3)
     target = Target(float(ev["width_mm"][0]), float(ev["height_mm"][0]))
     r = newton_fit(target, scene=SMALL3, validate_seeds=64, progress=False)
@@ -116,7 +116,9 @@ def test_a_synthetic_dynamic_pair_is_recovered_with_the_static_coefficients_held
     assert abs(r.exact["error_mm"]["width"]) <= 3.5 and abs(r.exact["error_mm"]["height"]) <= 3.5
     g, f = r.uncertainty["mu_grain_dynamic"], r.uncertainty["mu_floor_dynamic"]
     assert g["identified"] and g["low"] <= 0.5 <= g["high"] and g["high"] <= 0.9
-    assert not f["identified"] and r.mu["mu_floor_dynamic"] == 0.43  # not identified: at its static value
+    # not identified (the small pile's base never slides): reported at its static value, not the truth's 0.3
+    # nor the search's 0.215, and its range is the whole box, which holds the truth
+    assert not f["identified"] and r.mu["mu_floor_dynamic"] == 0.43 and f["low"] <= 0.3 <= f["high"]
     assert r.trajectory[0].mu == {"mu_grain_dynamic": 0.45, "mu_floor_dynamic": 0.215}  # searched from half
 
 
@@ -156,16 +158,19 @@ def test_cli_writes_the_one_cell_range_and_the_comparison_with_the_measured_mu(t
                  str(out)]) == 0
     text = capsys.readouterr().out
     assert "one-cell range" in text and "against the measured mu" in text
-    # 155 x 30 mm is out of the small pile's reach (17.5 mm high): no mu gets within a cell, and it says so
-    assert "mu_floor 0.430 vs 0.43 (+0.000, no mu gets the crest within one cell)" in text
+    # 155 x 30 mm is out of the small pile's reach (17.5 mm high): no mu gets within a cell, and it says so;
+    # mu_floor does not move the small pile's crest at all, and the line beside it says that
+    assert "mu_floor 0.430 vs 0.43 (+0.000, not identified: the crest does not move with it)" in text
     assert "mu_floor: no mu in the box keeps the crest within one cell" in text
+    assert "NOT within one cell (3.5 mm) of the target" in text and "on the rice pipe" not in text
     # a target the small pile meets at the start: the crest moves by less than a cell over the box, so neither
     # coefficient is identified, and the line beside mu says so
     assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "16", "--target-width-mm", "45.3",
                  "--target-height-mm", "12.5", "--fit", "static"]) == 0
     text = capsys.readouterr().out
-    assert "mu_floor 0.430 vs 0.43 (+0.000, not identified by the crest)" in text
+    assert "mu_floor 0.430 vs 0.43 (+0.000, not identified: the crest does not move with it)" in text
     assert "mu_floor: 0.100 to 1.500, reaching the fit's bound: not identified by the crest" in text
+    assert "within one cell (3.5 mm) of the target on both numbers" in text
     # the default: the dynamic coefficients, the static ones held and said so
     assert main(["fit", "--small", "--quiet", "--iters", "1", "--validate-seeds", "4", "--out", str(tmp_path / "d")]) == 0
     text = capsys.readouterr().out

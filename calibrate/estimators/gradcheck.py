@@ -51,15 +51,16 @@ import time
 
 import numpy as np
 
-from calibrate.judge import crest_at, default_scene, small_scene
+from calibrate.judge import SIGMA, crest_at, default_scene, small_scene
 from calibrate.targets import EXPERIMENT, Target
 from jaxca.coefficients import Friction, check_field
 from jaxca.timing import timed
 
 NAMES = ("mu_grain", "mu_floor")
 QUANTITIES = ("width", "height")
-SIGMA = 0.2
-"""The disorder width of the check (FINDINGS section 6: the staircase is gone at 0.1-0.3)."""
+DEFAULTS = {"h": 0.05, "batch": 128, "max_seeds": 512}
+"""The check's settings unless told: the finite-difference half step, and the reference's members per round and
+at most per point."""
 GRID_2D = tuple({"mu_grain": g, "mu_floor": f} for g in (0.6, 0.9, 1.2) for f in (0.2, 0.3, 0.43))
 """The 3 x 3 grid of the 2D check."""
 POINTS_3D = ({"mu_grain": 0.4, "mu_floor": 0.43}, {"mu_grain": 0.48, "mu_floor": 0.43},
@@ -111,7 +112,8 @@ def _summary(d):
     return float(d.mean()), sem
 
 
-def reference(points, *, h=0.05, sigma=SIGMA, batch=128, max_seeds=512, seed=0, scene=None, progress=True):
+def reference(points, *, h=DEFAULTS["h"], sigma=SIGMA, batch=DEFAULTS["batch"], max_seeds=DEFAULTS["max_seeds"],
+              seed=0, scene=None, progress=True):
     """The adaptive CRN finite-difference reference (module docstring): ``{(i, name, quantity): entry}``.
 
     Each entry: ``fd``, ``sem``, ``seeds``, ``scored`` (|fd| >= 3 sem) and
@@ -222,7 +224,8 @@ def check_settings(dim, *, sigma, h, batch, max_seeds):
         raise ValueError(f"need batch >= 2 and max_seeds >= batch, got {batch}, {max_seeds}")
 
 
-def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=0.05, batch=128, max_seeds=512, seed=0,
+def gradient_check(dim=2, points=None, *, sigma=SIGMA, h=DEFAULTS["h"], batch=DEFAULTS["batch"],
+                   max_seeds=DEFAULTS["max_seeds"], seed=0,
                    target: Target = EXPERIMENT, scene=None, only=None, reuse=None, progress=True) -> dict:
     """Run the check (module docstring); returns a JSON-able dict: ``rows``, ``summary``, ``default``.
 

@@ -21,7 +21,8 @@ fitted mu on fresh seeds.
 from calibrate.fit.config import CONFIGS, CmaConfig, GridConfig, NewtonConfig, RelaxedConfig, ScoreConfig, SettingError
 from calibrate.fit.driver import solve
 from calibrate.fit.methods import cma_fit, fit, grid_fit, newton_fit, relaxed_fit, score_fit, setup
-from calibrate.fit.problem import BOUNDS, FIT_NAMES, SIGMA, Problem, as_friction, reachability_warning, validate
+from calibrate.fit.problem import BOUNDS, FIT_NAMES, Problem, as_friction, reachability_warning, validate
+from calibrate.judge import SIGMA
 from calibrate.fit.result import FitResult, TraceRow
 
 __all__ = ["BOUNDS", "CONFIGS", "CmaConfig", "FIT_NAMES", "FitResult", "GridConfig", "NewtonConfig", "Problem",

@@ -17,7 +17,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from calibrate.fit.problem import SIGMA
+from calibrate.judge import SIGMA
 
 __all__ = ["CONFIGS", "CmaConfig", "GridConfig", "NewtonConfig", "RelaxedConfig", "ScoreConfig", "SettingError"]
 

@@ -21,6 +21,11 @@ from calibrate.targets import EXPERIMENT, Target
 
 __all__ = ["cma_fit", "fit", "grid_fit", "newton_fit", "relaxed_fit", "score_fit", "setup"]
 
+DEFAULT_FIT = {"newton": "dynamic", "relaxed": "static", "score": "static", "grid": "static", "cma": "static"}
+"""What each method fits unless told: the main job (newton) the dynamic coefficients with the static ones held
+at the measured values; the others the static coefficients (the twin has no dynamic friction)."""
+
+
 SOLVERS = {
     "newton": (lambda problem, config: NewtonSolver(config), True),
     "relaxed": (relaxed_solver, True),
@@ -31,7 +36,7 @@ SOLVERS = {
 """method -> (solver of (problem, config), whether the start must lie inside the bounds)."""
 
 
-def setup(method, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, scene=None, seed=0, config=None,
+def setup(method, target: Target = EXPERIMENT, names=None, *, start=None, scene=None, seed=0, config=None,
           **settings):
     """The problem and the solver of a fit, every argument checked; no work is done.
 
@@ -50,18 +55,20 @@ def setup(method, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, s
             settings.update(tau_start=tau[0], tau_end=tau[1])
         config = CONFIGS[method](**settings)
     make, bounded = SOLVERS[method]
+    names = FIT[DEFAULT_FIT[method]] if names is None else names
     problem = Problem.make(target, names, start=start, scene=scene, seed=seed, sigma=getattr(config, "sigma", None),
                            bounded=bounded)
     return problem, make(problem, config)
 
 
-def fit(method, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, scene=None, seed=0, progress=True,
+def fit(method, target: Target = EXPERIMENT, names=None, *, start=None, scene=None, seed=0, progress=True,
         checkpoint=None, resume=False, **settings) -> FitResult:
     """Fit ``names`` to ``target`` with ``method`` (:data:`SOLVERS`); validated on the exact CA.
 
     Args:
       target: the crest to match (:class:`calibrate.targets.Target`).
-      names: coefficients to fit; the others stay at ``start`` (default: the
+      names: coefficients to fit (default :data:`DEFAULT_FIT` of the method: :data:`calibrate.fit.problem.FIT`),
+        or ``"static"`` / ``"dynamic"``; the others stay at ``start`` (default: the
         paper's measured values).
       scene: the cylinder scene (default :func:`calibrate.judge.default_scene`).
       seed: base seed of the search (the validation runs on ``seed + 1``).
@@ -72,11 +79,6 @@ def fit(method, target: Target = EXPERIMENT, names=FIT_NAMES, *, start=None, sce
     """
     problem, solver = setup(method, target, names, start=start, scene=scene, seed=seed, **settings)
     return solve(problem, solver, progress=progress, checkpoint=checkpoint, resume=resume)
-
-
-DEFAULT_FIT = {"newton": "dynamic", "relaxed": "static", "score": "static", "grid": "static", "cma": "static"}
-"""What each method fits unless told: the main job (newton) the dynamic coefficients with the static ones held
-at the measured values; the others today's static fit (the twin has no dynamic friction)."""
 
 
 def newton_fit(target: Target = EXPERIMENT, names=FIT[DEFAULT_FIT["newton"]], **kw) -> FitResult:

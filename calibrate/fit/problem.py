@@ -39,7 +39,7 @@ MU_NAMES = COEFFICIENTS + DYNAMIC
 """Every coefficient a fit can hold or fit: the static ones and the dynamic ones."""
 
 FIT = {"static": ("mu_grain", "mu_floor"), "dynamic": ("mu_grain_dynamic", "mu_floor_dynamic")}
-"""The two fits by name: today's static coefficients, or the dynamic ones with the static held (the main job)."""
+"""The two fits by name: the static coefficients, or the dynamic ones with the static held (the main job)."""
 
 FIT_NAMES = FIT["static"]
 """What a fit fits unless told otherwise (the main job, :func:`calibrate.fit.newton_fit`, fits ``FIT["dynamic"]``)."""
@@ -48,11 +48,11 @@ BOUNDS = {"mu_grain": (0.1, 1.5), "mu_floor": (0.1, 1.5), "mu_wall": (0.1, 1.5),
           **{n: (0.05, 1.5) for n in DYNAMIC}}
 """Box the fit searches, per coefficient (the range of the paper's Table 4
 and of granular friction in general; below 0.1 the pile runs away).  A
-dynamic coefficient's box ends at its static coefficient, as the fit holds
-it (:attr:`Problem.box`): dynamic friction never holds more than static."""
+dynamic coefficient's box is 0.05 to its static coefficient, as the fit
+holds it (:attr:`Problem.box`): dynamic friction never holds more than
+static, and below 0.05 the moving grains of the rice pipe reach the
+domain's edge."""
 
-SIGMA = 0.2
-"""The friction disorder sigma the main job fits at, fixed (why: docs/friction-model.md section 12)."""
 
 
 def scaled_residuals(crest, target: Target):
@@ -149,6 +149,10 @@ def _check_names(names, scene):
     for n in ("mu_wall", "mu_wall_dynamic"):
         if n in names:
             check_mu_wall_read(scene)
+    for s, d in zip(COEFFICIENTS, DYNAMIC):
+        if s in names and d in names:
+            raise ValueError(f"fit {s} or {d}, not both: the dynamic coefficient is held at or below the static one,"
+                             " which the fit would move")
 
 
 @dataclass(frozen=True)
@@ -190,6 +194,10 @@ class Problem:
             raise ValueError(f"start names {unknown}; a start gives only {list(MU_NAMES)} (the disorder is its own"
                              " argument, sigma)")
         base = dict(MEASURED_MU, **(start or {}))
+        for s, d in zip(COEFFICIENTS, DYNAMIC):
+            if s in names and d in base:
+                raise ValueError(f"a start for {d} holds it while {s} is fitted: fit the static coefficients with"
+                                 " static friction only, or fit the dynamic ones")
         unmoved = {n: base[n] for n in names if n in base}
         for d in DYNAMIC:
             if d in names:  # unidentified, it is the static coefficient (no dynamic friction); searched from half

@@ -1,17 +1,20 @@
-"""Regenerate the 3D calibration of docs/calibration (issue 17's acceptance runs).
+"""Regenerate the 3D calibration of docs/calibration.
 
     .venv/bin/python docs/calibration/run3d.py [PART ...]   # all parts: about 40 minutes on 2 CPU cores
 
 One after the other in one process, so their wall times compare (the main
 job runs first and pays the compilation):
 
-* ``real3d_newton``: the main job, ``python -m calibrate fit`` on its defaults
-  (the 3D Gauss-Newton fit at sigma 0.2 from the measured mu);
+* ``main_dynamic``: the main job, ``python -m calibrate fit`` on its defaults
+  (the dynamic coefficients, the static ones held at the measured mu);
+* ``real3d_newton``: ``--fit static``, the 3D Gauss-Newton fit of the static
+  coefficients at sigma 0.2 from the measured mu;
 * ``real3d_grid``, ``real3d_cma``: the gradient-free baselines on the same
   disordered 3D model and target (``--disorder 0.2``);
 * ``synthetic3d_060_030``: a target made by the exact disordered 3D CA at
-  mu = (0.6, 0.3) on 64 seeds, fitted from the measured mu by the default
-  method.
+  mu = (0.6, 0.3) on 64 seeds, fitted from the measured mu (``--fit static``);
+* ``synthetic3d_dynamic_050_030``: a target made at the dynamic pair (0.5,
+  0.3) with the static mu held at the measured ones, fitted by the main job.
 
 * ``profile3d``: the exact crest along mu_grain through the main job's fit
   (mu_floor held), 8 seeds a point: where it leaves the one-cell band,
@@ -21,7 +24,8 @@ job runs first and pays the compilation):
 * ``real2d_newton``: the fast option, ``python -m calibrate fit --dim 2``
   (the same fit on the 2D section of the pipe).
 
-PARTS (default all): ``newton``, ``grid``, ``cma``, ``synthetic``, ``profile``, ``sigma``, ``newton2d``.  Writes
+PARTS (default all): ``dynamic``, ``newton``, ``grid``, ``cma``, ``synthetic``, ``synthetic_dynamic``, ``profile``,
+``sigma``, ``newton2d``.  Writes
 ``summary3d.json`` beside them, keeping the entries of parts not rerun.
 """
 import json
@@ -57,16 +61,18 @@ def brief(d):
                                   "ensemble_members", "members_to_one_cell", "uncertainty", "stop", "iterations")}
 
 
-def synthetic():
-    ev = crest_at(Friction(**TRUTH, sigma=SIGMA), seeds=64, seed=11, scene=default_scene(3))
+def synthetic(name="synthetic3d_060_030", truth=TRUTH, fitted="static"):
+    """A target made by the exact disordered 3D CA at ``truth`` on 64 seeds, fitted (``--fit fitted``) from the
+    measured mu: is it recovered within one cell, and do the ranges hold the truth?"""
+    ev = crest_at(Friction(**truth, sigma=SIGMA), seeds=64, seed=11, scene=default_scene(3))
     w, h = float(ev["width_mm"][0]), float(ev["height_mm"][0])
-    d = fit("synthetic3d_060_030", "--target-width-mm", str(w), "--target-height-mm", str(h))
+    d = fit(name, "--fit", fitted, "--target-width-mm", str(w), "--target-height-mm", str(h))
     rng, err = d["uncertainty"], d["exact"]["error_mm"]
-    return dict(brief(d), truth=TRUTH, target=[w, h],
+    return dict(brief(d), truth=truth, target=[w, h],
                 target_sem=[float(ev["width_sem"][0]), float(ev["height_sem"][0])],
                 within_one_cell=bool(abs(err["width"]) <= 3.5 and abs(err["height"]) <= 3.5),
                 range_holds_truth={n: bool(rng[n]["low"] is not None and rng[n]["low"] <= v <= rng[n]["high"])
-                                   for n, v in TRUTH.items()})
+                                   for n, v in truth.items()})
 
 
 def profile():
@@ -93,13 +99,16 @@ def sigma():
 
 
 PARTS = {
-    "newton": ("real3d_newton", lambda: brief(fit("real3d_newton"))),
+    "dynamic": ("main_dynamic", lambda: brief(fit("main_dynamic"))),
+    "newton": ("real3d_newton", lambda: brief(fit("real3d_newton", "--fit", "static"))),
     "grid": ("real3d_grid", lambda: brief(fit("real3d_grid", "--method", "grid", "--disorder", str(SIGMA)))),
     "cma": ("real3d_cma", lambda: brief(fit("real3d_cma", "--method", "cma", "--disorder", str(SIGMA)))),
     "synthetic": ("synthetic3d_060_030", synthetic),
+    "synthetic_dynamic": ("synthetic3d_dynamic_050_030", lambda: synthetic(
+        "synthetic3d_dynamic_050_030", {"mu_grain_dynamic": 0.5, "mu_floor_dynamic": 0.3}, "dynamic")),
     "profile": ("profile3d", profile),
     "sigma": ("sigma3d", sigma),
-    "newton2d": ("real2d_newton", lambda: brief(fit("real2d_newton", "--dim", "2"))),
+    "newton2d": ("real2d_newton", lambda: brief(fit("real2d_newton", "--dim", "2", "--fit", "static"))),
 }
 
 if __name__ == "__main__":
@@ -114,7 +123,7 @@ if __name__ == "__main__":
             summary = json.load(fh)
     for part, (key, _) in PARTS.items():  # fits made earlier and not rerun now: read their record
         saved = os.path.join(HERE, key, "fit.json")
-        if part not in parts and part in ("newton", "grid", "cma", "newton2d") and key not in summary \
+        if part not in parts and part in ("dynamic", "newton", "grid", "cma", "newton2d") and key not in summary \
                 and os.path.exists(saved):
             with open(saved) as fh:
                 summary[key] = brief(json.load(fh))

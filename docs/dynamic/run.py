@@ -11,7 +11,12 @@
   mu_grain_dynamic) runs in one compiled ensemble on the same keys; mu_floor and mu_wall stay at 0.43
   (Table 4; the paper gives no wall value), static and dynamic alike.  Writes ``heap.json`` and ``heap.png``.
 
-    .venv/bin/python docs/dynamic/run.py map heap      # about 10 and 6 minutes on 2 cores
+* ``probe``: what holds the height at the measured static mu: the largest H / N of a resting grain (the
+  ratio Eq. 1 tests) on the lifted pipe and after the collapse; probes that count more grains as in motion
+  (for a few steps after they arrive; under a grain that lands); and 16 members a point where the
+  diameter crosses 155 mm.  Writes ``probe.json`` and ``probe.png``.
+
+    .venv/bin/python docs/dynamic/run.py map heap probe   # about 10, 6 and 8 minutes on 2 cores
 """
 import os
 import sys
@@ -21,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from calibrate.judge import crest_at, default_scene
-from jaxca import FRICTION, Friction, metrics, scenes, simulate
+from jaxca import FRICTION, FRICTION3D, Friction, metrics, scenes, simulate
 from jaxca.engine import ensemble_keys
 from jaxca.outputs import write_json
 from jaxca.paper import CREST_MM
@@ -123,7 +128,103 @@ def plot_heap(out, path):
     plt.close(fig)
 
 
-PARTS = {"map": (run_map, plot_map), "heap": (run_heap, plot_heap)}
+PROBE_SEEDS = 4
+PROBE_STEPS = 170
+
+
+def _hn(occ):
+    """Per resting grain, |H| / N of the force pass (mu 0.9 / 0.43; H with the step thrust): the ratio Eq. 1
+    tests against the static mu."""
+    from jaxca.forces import force_pass
+
+    f = force_pass(jnp.asarray(occ), None, 0.9, 0.43)
+    n, rest = np.asarray(f.load), np.asarray(f.at_rest)
+    push = np.asarray(f.pushes + f.thrusts)
+    return np.hypot(push[0], push[1])[rest & (n > 0)] / n[rest & (n > 0)]
+
+
+def _probe_run(fr, memory=1, depth=0):
+    """The rice pipe's crest with "in motion" widened, on the rule's own step (not project code):
+    ``memory`` steps after a grain's last arrival, and ``depth`` grains down the column under a grain that
+    landed.  memory 1 and depth 0 is the rule as built."""
+    import jax
+
+    from jaxca.engine import State, make_step, resolve_params
+
+    scene, rule = default_scene(3), with_dynamic(with_disorder(FRICTION3D))
+    step = make_step(scene, rule)
+    params = resolve_params(scene, rule, {"friction": fr}, PROBE_SEEDS)
+
+    def one(key, p):
+        def body(c, _):
+            occ, t, age = c
+            moving = (age < memory) & occ
+            hit = age == 0
+            for _ in range(depth):  # the grain under a landed grain, and so on down the column
+                hit = jnp.concatenate([hit[1:], jnp.zeros_like(hit[:1])], axis=0) & occ
+                moving = moving | hit
+            new = step(State(occ, t, moving), key, p)
+            age = jnp.where(new.moving, 0, jnp.minimum(age + 1, 127)).astype(jnp.int8)
+            return (new.occ, t + 1, age), None
+
+        init = (jnp.asarray(scene.init), jnp.int32(0), jnp.full(scene.shape, 127, jnp.int8))
+        return jax.lax.scan(body, init, None, length=PROBE_STEPS)[0][0]
+
+    occ = jax.jit(jax.vmap(one))(ensemble_keys(0, PROBE_SEEDS), params)
+    c = metrics.crest3d(np.asarray(occ))
+    return [c["width_mm"]["mean"], c["height_mm"]["mean"]]
+
+
+def run_probe():
+    """What holds the height: H / N at rest, a longer memory of motion, impacts, and more members at the
+    crossing of 155 mm."""
+    t = time.perf_counter()
+    scene = default_scene(3)
+    start = _hn(scene.init)
+    held = simulate(scene, with_dynamic(with_disorder(FRICTION3D)), seeds=2, seed=0, params={"friction": Friction(
+        0.9, 0.43, 0.43, 0.2, mu_grain_dynamic=0.39)})
+    end = np.concatenate([_hn(o) for o in held.occ])
+    out = {"hn_at_rest": {"lifted_max": float(start.max()), "lifted_p99": float(np.percentile(start, 99)),
+                          "settled_max": float(end.max()), "settled_p99": float(np.percentile(end, 99))},
+           "probe_seeds": PROBE_SEEDS, "probe_steps": PROBE_STEPS, "memory": {}, "impact": {}}
+    for memory in (1, 3, 10, 100):
+        out["memory"][str(memory)] = {str(g): _probe_run(Friction(0.9, 0.43, 0.43, 0.2, mu_grain_dynamic=g,
+                                                                  mu_floor_dynamic=0.2), memory=memory)
+                                      for g in (0.45, 0.35, 0.25)}
+    for depth in (1, 14):
+        out["impact"][str(depth)] = {str(g): _probe_run(Friction(0.9, 0.43, 0.43, 0.2, mu_grain_dynamic=g,
+                                                                 mu_floor_dynamic=0.2), depth=depth)
+                                     for g in (0.45, 0.35)}
+    g = np.array([0.36, 0.38, 0.40, 0.42])
+    ev = crest_at(Friction(mu_grain=0.9, mu_floor=0.43, sigma=MAP_SIGMA, mu_grain_dynamic=g, mu_floor_dynamic=0.43),
+                  seeds=16, seed=1, scene=scene, stop_at_edge=True)
+    out["crossing"] = {"mu_grain_dynamic": g.tolist(), "seeds": 16,
+                       **{k: np.asarray(ev[k]).tolist() for k in ("width_mm", "width_sem", "height_mm", "height_sem")}}
+    out["wall_s"] = time.perf_counter() - t
+    return out
+
+
+def plot_probe(out, path):
+    fig, ax = plt.subplots(figsize=(5, 3.6), constrained_layout=True)
+    for memory, pts in out["memory"].items():
+        w, h = zip(*pts.values())
+        ax.plot(w, h, "o-", ms=3, label=f"in motion for {memory} step(s) after arriving")
+    for depth, pts in out["impact"].items():
+        w, h = zip(*pts.values())
+        ax.plot(w, h, "s--", ms=3, label=f"and {depth} grain(s) under a landing")
+    c = out["crossing"]
+    ax.errorbar(c["width_mm"], c["height_mm"], xerr=c["width_sem"], yerr=c["height_sem"], fmt="k.", label="the rule,"
+                " 16 members")
+    ax.add_patch(plt.Rectangle((CREST_MM[0] - 3.5, CREST_MM[1] - 3.5), 7, 7, color="0.85", label="155 x 30 +- a cell"))
+    ax.set_xlabel("3D crest diameter (mm)")
+    ax.set_ylabel("height (mm)")
+    ax.legend(fontsize=6)
+    ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+PARTS = {"map": (run_map, plot_map), "heap": (run_heap, plot_heap), "probe": (run_probe, plot_probe)}
 
 if __name__ == "__main__":
     for name in sys.argv[1:] or list(PARTS):

@@ -22,7 +22,7 @@ import numpy as np
 from calibrate.judge import default_scene, rule_for
 from jaxca.engine.ensemble import ensemble_keys, resolve_params
 from jaxca.engine.settle import dense_runner, start_carry
-from jaxca.paper import MEASURED_MU
+from jaxca.coefficients import Friction
 
 MEMBERS, START, STEPS = 16, 30, 4
 OP = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (\(?[^=]*?\)?) (fusion|copy|transpose|pad|slice|dynamic-slice|"
@@ -33,8 +33,8 @@ TYPES = re.compile(r"\b(pred|f32|f64|s8|u8|s32|u32|s64)\[")
 def main():
     scene = default_scene(3)
     rule = rule_for(scene, True)
-    mu = dict(MEASURED_MU, mu_grain=0.4718, mu_floor=0.7183, disorder=0.2)
-    p = {k: jnp.asarray(v) for k, v in resolve_params(scene, rule, mu, MEMBERS).items()}
+    mu = {"friction": Friction(mu_grain=0.4718, mu_floor=0.7183, sigma=0.2)}
+    p = jax.tree.map(jnp.asarray, resolve_params(scene, rule, mu, MEMBERS))
     keys = ensemble_keys(0, MEMBERS)
     occ = jnp.asarray(np.broadcast_to(scene.init, (MEMBERS,) + scene.shape))
     run = dense_runner(scene, rule)

@@ -23,8 +23,8 @@ import numpy as np
 from jaxca.engine import memory, packed
 from jaxca.engine.devices import place
 from jaxca.engine.params import check_int, resolve_params
-from jaxca.engine.settle import (dense_runner, lattice_occ, run_chunks, run_to_rest, settled_members, start_carry,
-                                 start_lattice)
+from jaxca.engine.settle import (dense_runner, lattice_occ, quiet_steps, run_chunks, run_to_rest, settled_members,
+                                 start_carry, start_lattice)
 from jaxca.engine.step import check_shape
 from jaxca.rules.base import Rule
 from jaxca.scenes import Scene
@@ -165,8 +165,9 @@ def simulate(
         raise ValueError(f"crop must be True or False, got {crop!r}")
     max_steps = check_int("max_steps", max_steps, 0, 2**31 - 1)
     chunk = check_int("chunk", chunk, 1)
-    # Chunks of members give the one run's result only where a member that made no move has settled for good,
-    # and where no member's stop depends on the others': the threshold and gravity rules, without stop_at_edge.
+    # Chunks of members give the one run's result only where a member that made no move (for quiet_steps(rule)
+    # steps) has settled for good, and where no member's stop depends on the others': the threshold and gravity
+    # rules, without stop_at_edge.
     chunkable = backend == "dense" and not stop_at_edge and getattr(rule, "decide", "threshold") != "random"
     memory.check_fits(scene.shape, rule, n, backend, what=f"an ensemble of {n:,} members", chunked=chunkable)
     occ0 = _check_init(scene, init, n)
@@ -198,7 +199,7 @@ def simulate(
         last_move, edge_hit = (np.concatenate([q[i] for q in parts]) for i in (2, 3))
     wall = time.perf_counter() - t0
     spatial = tuple(range(1, scene.ndim + 1))
-    settled = settled_members(scene, p, steps, last_move)
+    settled = settled_members(scene, p, steps, last_move, quiet_steps(rule))
     return Result(
         scene=scene, rule=rule, occ=occ, steps=steps,
         settle_step=last_move + 1, settled=settled,

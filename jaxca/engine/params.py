@@ -16,11 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxca.coefficients import FIELDS
 from jaxca.rules.base import Rule
 from jaxca.scenes import Scene, check_scene_param
 
 
-FRICTION_FIELDS_HINT = ("mu_grain", "mu_floor", "mu_wall", "sigma", "disorder")
+FRICTION_FIELDS_HINT = FIELDS + ("disorder",)
 """Fields of :class:`jaxca.coefficients.Friction` (and the disorder's other name): given as parameters of their
 own, the refusal says how to pass them."""
 

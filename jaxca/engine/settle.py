@@ -50,12 +50,27 @@ def start_carry(m: int):
     return jnp.int32(0), jnp.full((m,), -1, jnp.int32), jnp.zeros((m,), bool)
 
 
-def settle_loop(advance, moved_of, edge_of, schedule_active=None, stop_at_edge=False):
+def quiet_steps(rule: Rule) -> int:
+    """How many steps in a row without a move make a member settled: 1, or 2 for a rule that tracks motion.
+
+    A step that moves nothing is a fixed point of a rule whose step depends
+    on the grains alone.  With dynamic friction it was run with the grains
+    that arrived the step before held by the dynamic coefficients; the next
+    step holds every grain by the static ones, and that can start a move
+    the first one did not (a train cancelled by an opposite one, squeezed,
+    is not cancelled once the opposite one holds).  A second step without a
+    move starts from an empty moving plane, and is a fixed point.
+    """
+    return 2 if rule.tracks_motion else 1
+
+
+def settle_loop(advance, moved_of, edge_of, schedule_active=None, stop_at_edge=False, quiet=1):
     """The chunk runner's loop, shared by both backends.
 
     ``loop(state, t, last_move, edge_hit, t_stop)`` applies ``advance(state,
-    t) -> state`` until ``t_stop`` or until no member moved in a step (and
-    ``schedule_active(t)``, if given, is false: the pipe is gone).
+    t) -> state`` until ``t_stop`` or until no member moved in the last
+    ``quiet`` steps (:func:`quiet_steps`; and ``schedule_active(t)``, if
+    given, is false: the pipe is gone).
     ``moved_of(new, old)`` and ``edge_of(new)`` give one bool per member, in
     the shape of ``last_move`` and ``edge_hit``.  With ``stop_at_edge`` a
     member that has reached the domain's edge no longer keeps the ensemble
@@ -72,23 +87,26 @@ def settle_loop(advance, moved_of, edge_of, schedule_active=None, stop_at_edge=F
             new = advance(old, t)
             moved = moved_of(new, old)
             edge_hit = edge_hit | edge_of(new)
-            active = jnp.any(moved & ~edge_hit) if stop_at_edge else jnp.any(moved)
+            last_move = jnp.where(moved, t, last_move)
+            busy = t - last_move < quiet  # moved in one of the last ``quiet`` steps
+            active = jnp.any(busy & ~edge_hit) if stop_at_edge else jnp.any(busy)
             if schedule_active is not None:
                 active = active | schedule_active(t)
-            return new, t + 1, jnp.where(moved, t, last_move), edge_hit, active
+            return new, t + 1, last_move, edge_hit, active
 
         return jax.lax.while_loop(cond, body, (state, t, last_move, edge_hit, jnp.array(True)))
 
     return loop
 
 
-def settled_members(scene: Scene, params, steps: int, last_move) -> np.ndarray:
+def settled_members(scene: Scene, params, steps: int, last_move, quiet: int = 1) -> np.ndarray:
     """bool ``(B,)``: which members had settled when a run of ``steps`` steps ended.
 
-    A member has settled when it made no move in the last step run
-    (``last_move < steps - 1``) and the scene's geometry was final at that
-    step (:meth:`jaxca.scenes.Scene.schedule_done` with its own ``params``,
-    float32 ``(B,)``), the same test by which :func:`settle_loop` stops.
+    A member has settled when it made no move in the last ``quiet`` steps
+    run (``last_move < steps - quiet``, :func:`quiet_steps`) and the scene's
+    geometry was final at the last step (:meth:`jaxca.scenes.Scene.schedule_done`
+    with its own ``params``, float32 ``(B,)``), the same test by which
+    :func:`settle_loop` stops.
     """
     last_move = np.asarray(last_move)
     done_fn = scene.schedule_done()
@@ -96,7 +114,7 @@ def settled_members(scene: Scene, params, steps: int, last_move) -> np.ndarray:
         done = np.ones(last_move.shape, bool)
     else:
         done = np.asarray(jax.vmap(done_fn, in_axes=(None, 0))(jnp.int32(max(steps - 1, 0)), params))
-    return (steps > 0) & (last_move < steps - 1) & done
+    return (steps >= quiet) & (last_move < steps - quiet) & done
 
 
 def lattice_occ(lattice):
@@ -150,7 +168,8 @@ def _cached_dense_runner(scene: Scene, rule: Rule, stop_at_edge: bool):
             return vstep(State(lat, t), keys, params).occ
 
         loop = settle_loop(advance, lambda new, old: jnp.any(lattice_occ(new) != lattice_occ(old), axis=spatial),
-                           lambda new: jnp.any(lattice_occ(new) & edge, axis=spatial), schedule, stop_at_edge)
+                           lambda new: jnp.any(lattice_occ(new) & edge, axis=spatial), schedule, stop_at_edge,
+                           quiet_steps(rule))
         return loop(lattice, t, last_move, edge_hit, t_stop)
 
     return jax.jit(run)

@@ -330,7 +330,7 @@ class FrictionRule(Rule):
             return value.resolved()
         full = value.resolved()
         for s, d in zip(COEFFICIENTS, DYNAMIC):
-            if np.any(np.asarray(getattr(full, d)) != np.asarray(getattr(full, s))):
+            if np.any(np.asarray(getattr(full, d), np.float32) != np.asarray(getattr(full, s), np.float32)):
                 raise ValueError(f"a {d} below {s} needs the rule with dynamic friction"
                                  f" (jaxca.rules.with_dynamic({self.name!r})); the {self.name!r} rule has static"
                                  " friction only")

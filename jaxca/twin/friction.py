@@ -327,7 +327,12 @@ def _bodies_disordered(excess, resist, pushed, rest_p, load, sigma):
 
 
 def _temperature(friction, tau, disordered):
-    """The width of every relaxed test: ``friction.sigma`` for the disordered twin, else ``tau`` (one required)."""
+    """The width of every relaxed test: ``friction.sigma`` for the disordered twin, else ``tau`` (one required).
+
+    The twin has static friction only: a :class:`jaxca.Friction` with dynamic coefficients is refused."""
+    if friction.dynamic:
+        raise ValueError("the twin has static friction only; give no mu_*_dynamic (the exact CA has dynamic friction:"
+                         " jaxca.rules.with_dynamic)")
     if disordered:
         if tau is not None:
             raise ValueError("the disordered twin's temperature is friction.sigma; give no tau")
