@@ -84,7 +84,6 @@ def crest_at(candidates: Friction, *, seeds=64, seed=0, scene=None, max_steps=30
     if not isinstance(candidates, Friction):
         raise ValueError(f"candidates must be a jaxca.Friction (Friction.stack of a list), got"
                          f" {type(candidates).__name__}")
-    candidates.check()
     scene = scene or default_scene()
     rule = rule_for(scene, bool(np.any(np.asarray(candidates.sigma) > 0)), candidates.dynamic)
     k = candidates.size() or 1

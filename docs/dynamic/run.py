@@ -130,6 +130,8 @@ def plot_heap(out, path):
 
 PROBE_SEEDS = 4
 PROBE_STEPS = 170
+AGE_CAP = 1000
+"""Steps since a grain last arrived, counted up to this (longer than any memory probed; "never" at the start)."""
 
 
 def _hn(occ):
@@ -164,10 +166,10 @@ def _probe_run(fr, memory=1, depth=0):
                 hit = jnp.concatenate([hit[1:], jnp.zeros_like(hit[:1])], axis=0) & occ
                 moving = moving | hit
             new = step(State(occ, t, moving), key, p)
-            age = jnp.where(new.moving, 0, jnp.minimum(age + 1, 127)).astype(jnp.int8)
+            age = jnp.where(new.moving, 0, jnp.minimum(age + 1, AGE_CAP))  # int32: no overflow at the cap
             return (new.occ, t + 1, age), None
 
-        init = (jnp.asarray(scene.init), jnp.int32(0), jnp.full(scene.shape, 127, jnp.int8))
+        init = (jnp.asarray(scene.init), jnp.int32(0), jnp.full(scene.shape, AGE_CAP, jnp.int32))
         return jax.lax.scan(body, init, None, length=PROBE_STEPS)[0][0]
 
     occ = jax.jit(jax.vmap(one))(ensemble_keys(0, PROBE_SEEDS), params)
