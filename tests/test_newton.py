@@ -180,3 +180,51 @@ def test_cli_writes_the_one_cell_range_and_the_comparison_with_the_measured_mu(t
     assert d["method"] == "newton" and d["dim"] == 3 and d["mu"]["disorder"] == 0.2
     assert set(d["uncertainty"]) >= {"mu_grain", "mu_floor", "jacobian", "tol_mm"}
     assert (out / "fit.png").stat().st_size > 10_000
+
+
+class _LuckyFarSample:
+    """A stand-in problem (no CA): a linear width in one coefficient, whose first members (the far mode's)
+    are one cell closer to the target height at the start point than anywhere else, as a coarse sample can be."""
+
+    names = ("mu_grain_dynamic",)
+    bounds = (np.array([0.05]), np.array([0.9]))
+    x0 = np.array([0.45])
+    target = Target(150.0, 30.0)
+
+    def evaluate(self, xs, seeds):
+        w = np.array([[150.0 - 60.0 * (x[0] - 0.5)] * seeds for x in xs])
+        h = np.full((len(xs), seeds), 30.0)
+        for i, x in enumerate(xs):  # members beyond the far mode's are one cell high everywhere, those at x0 not
+            h[i, :] += np.where(np.arange(seeds) < 4, 0.0 if np.array_equal(x, self.x0) else 3.5, 3.5)
+        return {"width_all": w, "height_all": h, "width_mm": w.mean(1), "height_mm": h.mean(1),
+                "width_sem": np.zeros(len(xs)), "height_sem": np.zeros(len(xs)),
+                "edge_hit": np.zeros(len(xs)), "members": len(xs) * seeds}
+
+    def loss(self, width_mm, height_mm):
+        from calibrate.loss import loss
+        return loss(width_mm, height_mm, self.target)
+
+    def text(self, x):
+        return f"x={x}"
+
+    def fitted(self, x):
+        return {"mu_grain_dynamic": float(x[0])}
+
+
+def test_a_near_iterate_worse_than_a_lucky_far_sample_returns_to_it_and_measures_it_again():
+    from calibrate.fit.config import NewtonConfig
+    from calibrate.fit.newton import NewtonSolver
+
+    problem, solver = _LuckyFarSample(), NewtonSolver(NewtonConfig(iters=8, seeds=8))
+    s, notes = solver.init(problem), []
+    for k in range(8):
+        s, step = solver.step(problem, s, k)
+        notes.append(step.text)
+        if solver.done(s):
+            break
+    # The far start (4 lucky members) beats every near iterate on those members; the search goes back to it
+    # once, measures it on all 8 members (accepted there), and then stops on a near comparison instead of
+    # halving towards it until the iteration cap.
+    assert "back to it, measured on 8" in notes[1], notes[1]
+    assert s.best.near and np.array_equal(s.best.x, problem.x0), s.best
+    assert solver.done(s) and k < 7, notes

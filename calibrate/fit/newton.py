@@ -20,9 +20,13 @@ The descent is the Gauss-Newton step on the problem's scaled residuals
 coefficient's change to it (a box, so a clipped step may turn), and the
 point is kept in the bounds.
 
-* An iterate whose loss is worse than the best so far (the first near
-  iterate is compared on the far mode's members) is not stepped from: the
-  next point is halfway back to the best one, and the trust region halves.
+* An iterate whose loss is worse than the best so far is not stepped from:
+  the next point is halfway back to the best one, and the trust region
+  halves.  The first near iterate is compared with the far best on the far
+  mode's members; if it is worse, the next point is the far best itself,
+  measured again in the near mode and accepted as such (the far mode's few
+  members are a coarse sample: halving towards a point that only they
+  measured could go on to the iteration cap).
   In the near mode that happens only after a step predicted to move the
   crest by a cell or more (the crest is not linear over it); a smaller
   rejected step stops the search.
@@ -183,6 +187,8 @@ class NewtonSolver(Solver):
             accepted = True
         elif s.near == s.best.near:
             accepted = ls <= s.best.loss
+        elif np.array_equal(s.x, s.best.x):  # the far best, measured again in the near mode: the near best
+            accepted = edge == 0
         else:  # the first near iterate: compared with the far best on the far mode's members (a subset of its own)
             sub = [float(np.mean(ev[f"{q}_all"][0][:coarse])) for q in ("width", "height")]
             accepted = edge == 0 and float(problem.loss(*sub)) <= s.best.loss
@@ -195,6 +201,11 @@ class NewtonSolver(Solver):
             upd, opt = _clip(cfg.max_step).update(jnp.asarray(g, jnp.float32), _with_trust(opt, trust))
             upd = np.asarray(upd, np.float64)
             note = "step " + ", ".join(f"{d:+.4f}" for d in upd)
+        elif s.near and not best.near:  # back to the far best, to measure it in the near mode
+            trust *= 0.5
+            upd = best.x - s.x
+            note = (f"worse than iteration {best.k + 1} on its {coarse} members: back to it, measured on {cfg.seeds},"
+                    f" trust region {trust:.3g}")
         else:
             trust *= 0.5
             upd = 0.5 * (best.x - s.x)
@@ -203,7 +214,7 @@ class NewtonSolver(Solver):
                 f" {'near: central' if s.near else 'far: forward'} differences) at {problem.text(s.x)}; "
                 + "; ".join(f"d(width, height)/d{n} {jac[0, j]:+.1f}, {jac[1, j]:+.1f} mm" for j, n in enumerate(names))
                 + f"; {note}; ")
-        x_new = np.clip(s.x + upd, lo, hi)
+        x_new = best.x.copy() if s.near and not accepted and not best.near else np.clip(s.x + upd, lo, hi)
         if s.near and not accepted and best.near and np.all(np.abs(best.jac @ (s.x - best.x)) < CELL_MM):
             stop = (f"stopped at iteration {k + 1}: a step predicted to move the crest by less than a cell made"
                     " the sample's loss worse, so its noise outweighs what is left to gain; the best iterate is kept")
