@@ -127,7 +127,9 @@ def test_pathwise_forward_is_the_exact_ca_and_changing_mu_does_not_recompile():
 @pytest.mark.slow
 def test_3d_twin_jacobian_and_pathwise_forward_on_the_small_3d_scene():
     """On the cubic lattice: the disordered twin's Jacobian is finite and the straight-through forward pass is the
-    exact disordered ensemble (same keys), as in 2D."""
+    exact disordered ensemble (same keys), as in 2D.  At (0.4, 0.43) the twin's height rises with mu_grain, as the
+    exact crest's does (+6.4 +- 0.6 mm per unit, docs/gradcheck/gradcheck_3d.md): its centre column's top grain
+    slides off a symmetric peak at low grain friction (docs/relaxation.md section 11, "The height")."""
     from calibrate.estimators.relaxed import relaxed_gradient
 
     sc = small_scene(3)
@@ -135,6 +137,8 @@ def test_3d_twin_jacobian_and_pathwise_forward_on_the_small_3d_scene():
     r = relaxed_gradient(sc, pt, steps=40)
     assert all(np.isfinite(r["dcrest"][n]).all() for n in ("mu_grain", "mu_floor"))
     assert abs(r["mass"] - sc.init.sum()) < 1e-2
+    low = relaxed_gradient(sc, pt.replace(mu_grain=0.4), steps=40)["dcrest"]["mu_grain"]
+    assert np.isfinite(low).all() and low[0] < 0.0 and low[1] > 1.0, low
     pw = pathwise_gradient(sc, pt, seeds=4, seed=2, steps=40)
     ev = crest_at(pt, seeds=4, seed=2, scene=sc)
     assert pw["unsettled"] == 0 and ev["settled"][0] == 1.0

@@ -1,5 +1,6 @@
 """The twin on the cubic lattice: 3D Moore fluxes, the 3D friction twin's binary equivalence, mass, bounds, gradients."""
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +10,7 @@ import pytest
 from calibrate.judge import small_scene
 from jaxca import Friction, metrics, scenes
 from jaxca.engine import State, make_step
-from jaxca.rules import FRICTION3D, MOORE3D
+from jaxca.rules import FRICTION3D, FRICTION3D_DISORDER, MOORE3D
 from jaxca.twin.friction import check_relaxable, relaxed_friction_run, relaxed_friction_step
 from jaxca.twin.gravity import moore3d_step, soft_crest3d_cells, soft_crest3d_mm
 
@@ -144,6 +145,42 @@ def test_fractional_states_keep_mass_and_bounds(rng):
             assert np.all(np.abs(np.asarray(p.sum(axis=(1, 2, 3))) - m0) < 1e-4 * m0), (disordered, t)
             assert float(p.min()) >= -1e-6 and float(p.max()) <= 1 + 1e-6, (disordered, t)
             assert float(jnp.abs(jnp.where(WALLS, p, 0.0)).max()) < 1e-6
+
+
+def test_peak_between_fractional_side_cells_slides_as_the_exact_expectation():
+    """A grain alone on a 3 x 3 plateau, its four side cells occupied with probability 0.4: in the exact rule it
+    stands on a step towards every vacant side whose opposite side is occupied, so it slides in most states (the
+    mean over the 16 states of the side cells and 256 fields, sigma 0.2).  The twin reads its sides' states (the
+    step thrust side by side): after one step its peak is at most half as far from that mean as a grain that
+    never moves (a mirror-symmetric mean-field state has no net push there), and it stays more often with more
+    grain friction.  (The scene's walls are clear of the plateau, so the batched twin of the fractional test
+    serves.)"""
+    peak, sides = (1, 3, 4), ((1, 2, 4), (1, 4, 4), (1, 3, 3), (1, 3, 5))
+    base = np.zeros((NZ, NX, NY), bool)
+    base[0, 2:5, 3:6] = base[peak] = True
+    assert not (base & WALLS).any()
+    mu = lambda g: Friction(g, np.float32(0.43), np.float32(0.43), np.float32(0.2))
+    exact = jax.jit(jax.vmap(make_step(scenes.Scene("w", np.zeros_like(WALLS), WALLS), FRICTION3D_DISORDER),
+                             in_axes=(None, 0, None)))
+    keys = jax.random.split(jax.random.key(5), 256)
+    want = 0.0
+    for bits in itertools.product((False, True), repeat=len(sides)):
+        occ = base.copy()
+        for b, c in zip(bits, sides):
+            occ[c] = b
+        out = exact(State(jnp.asarray(occ), jnp.int32(0)), keys, {"friction": mu(np.float32(0.6))}).occ
+        weight = 0.4 ** sum(bits) * 0.6 ** (len(sides) - sum(bits))
+        want += weight * float(np.asarray(out)[(slice(None),) + peak].mean())
+    p = base.astype(np.float32)
+    for c in sides:
+        p[c] = 0.4
+    g = np.resize(np.float32([0.5, 0.6, 0.7]), B)
+    batch = jax.tree.map(lambda v: jnp.asarray(np.broadcast_to(v, (B,)), jnp.float32), mu(g))
+    got = _twin(True, True)(jnp.asarray(np.broadcast_to(p, (B,) + p.shape)), batch, jnp.float32(0.2))
+    got = np.asarray(got)[(slice(0, 3),) + peak]
+    assert want < 0.5, want
+    assert abs(got[1] - want) < 0.5 * (1.0 - want), (got, want)
+    assert got[0] < got[1] < got[2], got
 
 
 @pytest.mark.slow  # 23 s (the default tier's budget); the 2D one stays

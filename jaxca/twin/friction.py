@@ -57,8 +57,11 @@ ties).  ``docs/relaxation.md`` derives each line; in order:
 
 The step thrust's geometry (the terrace length m of a step edge) is taken
 from the rounded state ``p > 1/2`` and not differentiated; it does not
-depend on mu.  Solid cells are static; walls get the Janssen term.  Not
-relaxed: the lift schedule, glued cells and the tilt test (a clear error).
+depend on mu.  In 2D the side cells' test is rounded too; on the cubic
+lattice it is resolved over the side cells' states (:func:`_side_mixture`),
+so a peak of a mirror-symmetric state is pushed towards each side.  Solid
+cells are static; walls get the Janssen term.  Not relaxed: the lift
+schedule, glued cells and the tilt test (a clear error).
 
 **The cubic lattice** (``p`` of shape ``(nz, nx, ny)``, axes z, x, y): the
 same parts over the two horizontal axes and the four slide directions, the
@@ -75,7 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxca.forces import PUSH_K, below, contact_mu, directions, force_layers, offset, step_slopes
+from jaxca.forces import PUSH_K, below, contact_mu, directions, force_layers, offset, step_slopes, terraces
 from jaxca.lattice import line_unview, line_view, neighbour, scan_x, shift_x
 from jaxca.twin.gravity import moore3d_flux, moore3d_inflow, moore_flux, uniform_share
 from jaxca.rules.friction import CARRY_TOL
@@ -483,11 +486,73 @@ def _soft_forces3d(p, sol, mu_grain, mu_floor, mu_wall, k):
     return f, mu_cell
 
 
-def _step_thrusts_rounded(p, solid):
-    """W tan(beta) of step-edge grains along x and y, ``(2, nz, nx, ny)``, on the rounded state (not differentiated)."""
+def _step_sides3d(p, sol):
+    """The step thrust side by side: the slope towards each direction and the vacancy of the side cell there.
+
+    Returns ``(slope, vac)``, float ``(4, nz, nx, ny)`` in the order of
+    :data:`DIRECTIONS_3D`.  ``slope`` is 1/m, the step a grain would stand
+    on if its side cell towards d were vacant (m the terrace of the row
+    below from the cell below that side cell on, ending at a vacant cell;
+    0 where there is none), taken on the rounded state ``p > 1/2`` and not
+    differentiated (as the 2D twin's terrace).  ``vac`` is the
+    probability that the side cell is vacant (the domain's edge and solid
+    cells are blocked); it carries the gradient.  On binary states
+    ``vac_+ slope_+ - vac_- slope_-`` is :func:`jaxca.forces.step_slopes`.
+    """
     occ = jax.lax.stop_gradient(p) > 0.5
-    blocked = occ if solid is None else occ | jnp.asarray(solid)
-    return step_slopes(blocked, below(occ, False), below(blocked, True)).astype(p.dtype)
+    s = np.zeros(p.shape, bool) if sol is None else sol
+    blocked = occ | jnp.asarray(s)
+    gb, bb = below(occ, False), below(blocked, True)
+    slope = []
+    for ax, sg in DIRECTIONS_3D:
+        n, drop = terraces(line_view(gb, 1 + ax), line_view(bb, 1 + ax), reverse=sg > 0)
+        m = shift_x(jnp.where(drop, n, 0), sg, 0)
+        slope.append(line_unview(jnp.where(m > 0, 1.0 / jnp.maximum(m, 1), 0.0), 1 + ax))
+    b = jnp.minimum(p + jnp.asarray(s, p.dtype), 1.0)
+    vac = [1.0 - neighbour(b, offset(3, 1 + ax, sg), 1.0) for ax, sg in DIRECTIONS_3D]
+    return jnp.stack(slope).astype(p.dtype), jnp.stack(vac)
+
+
+def _side_mixture(load_push, carry, at_rest, slope, vac):
+    """Per direction, the pushed probability and the push given pushed, over the four states of the two side cells.
+
+    The exact rule's step thrust on a resting grain depends on its two side
+    cells along the axis: towards d it is ``+s_d`` with only the side
+    towards d vacant, ``-s_-d`` with only the other, ``s_d - s_-d`` with
+    both (a symmetric peak gets none) and 0 with neither.  The twin's
+    sides are independent cells of vacancy ``v_d``, ``v_-d``, so the grain
+    is pushed towards d (the exact rule's sign test, ``c_d > 0`` or ``D_d >
+    0``, on each of the four states) with probability ``P_d``, and its push
+    given that is the mean over the pushing states.  All arrays ``(4, nz,
+    nx, ny)`` (directions first; ``at_rest`` broadcast); ``load_push`` the
+    expected push towards d without the thrust.  On binary states ``P_d``
+    is 0 or 1 and the push is the exact rule's.
+
+    A head's own side cell towards d is its target, and a member's is the
+    next grain of its body, so the twin's walks also read ``P`` given that
+    side cell: ``P_head`` given it vacant (the two states with it vacant,
+    weighted by the other side) and ``P_member`` given it blocked; then a
+    head's target vacancy is counted once, in the acceptance, not again in
+    ``P``.  Returns ``(P, P_head, P_member, push)``; ``push`` is
+    ``load_push`` where ``P = 0`` (safe division).
+    """
+    opp = np.array([1, 0, 3, 2])
+    s_o, v_o = slope[opp], vac[opp]
+    # (own side vacant?, weight given the own side, thrust towards d)
+    states = ((True, 1.0 - v_o, slope), (False, v_o, -s_o), (True, v_o, slope - s_o),
+              (False, 1.0 - v_o, jnp.zeros_like(slope)))
+    prob, mass, head, member = 0.0, 0.0, 0.0, 0.0
+    for own_vacant, w, thrust in states:
+        push = load_push + at_rest * thrust
+        wk = jnp.where((carry > 0) | (push > 0), w, 0.0)
+        wv = wk * (vac if own_vacant else 1.0 - vac)
+        prob, mass = prob + wv, mass + wv * push
+        if own_vacant:
+            head = head + wk
+        else:
+            member = member + wk
+    some = prob > 0
+    return prob, head, member, jnp.where(some, mass / jnp.where(some, prob, 1.0), load_push)
 
 
 def _survival(kill, link_prev):
@@ -528,12 +593,17 @@ def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, ste
     1. **Gravity**: :func:`jaxca.twin.gravity.moore3d_flux` (the 9 moves of
        the 3D Moore rule, its ranks and uniform random choices as shares).
     2. **Forces**: :func:`jaxca.forces.force_layers` on probability masks
-       (as :func:`soft_forces`), with the step thrust along x and y from
-       the rounded state.
-    3. **Bodies** per direction: the 2D twin's pushed chain (a hard sign
-       test), ``pi``, ``beta``, ``fire`` (:func:`_bodies`, or
-       :func:`_bodies_disordered` with ``disorder``), and the proposing
-       probability ``Pc`` (given the grain, head target vacant).
+       (as :func:`soft_forces`); the step thrust side by side
+       (:func:`_step_sides3d`: each direction's slope from the rounded
+       terrace, its side cell's vacancy soft).
+    3. **Bodies** per direction: the pushed chain, the exact rule's sign
+       test on each of the four states of the grain's two side cells
+       (:func:`_side_mixture`: the pushed probability ``P_d``, scaling the
+       resting probability, and the push given pushed), then ``pi``,
+       ``beta``, ``fire`` (:func:`_bodies`, or :func:`_bodies_disordered`
+       with ``disorder``), and the proposing probability ``Pc`` (given the
+       grain, head target vacant).  A head's terms read ``P_d`` given its
+       side cell towards d (its target) vacant, a member's given it a grain.
     4. **Squeeze**, conditional: a member of a d-body is squeezed with the
        probability ``Pc_{-d}`` that it is in a proposing body the opposite
        way (the 2D twin uses the product ``Pc_d Pc_{-d}``, the same on
@@ -573,7 +643,8 @@ def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, ste
 
     Every other approximation is the 2D twin's (module docstring and
     docs/relaxation.md sections 4 and 10): independent cells, the pushed
-    chain's hard sign test, the mean body, the step thrust's rounded
+    chain's hard sign test (here per side state), the mean body (one push
+    given pushed for heads and members), the step thrust's rounded terrace
     geometry, the stack gate applied once at the train's layer, and, with
     disorder, Fenton-Wilkinson sums of an annealed field.  On binary states
     at tau -> 0 (or sigma = 0) the step is the exact FRICTION3D step
@@ -595,9 +666,6 @@ def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, ste
     free0 = jnp.maximum(vac - grav_in, 0.0)  # vacant and won by no gravity move
 
     f, mu_cell = _soft_forces3d(jax.lax.stop_gradient(p) if detach_forces else p, sol, mu_g, mu_f, mu_w, k)
-    pushes = f.push
-    if step_thrust:
-        pushes = pushes + f.at_rest[None] * _step_thrusts_rounded(p, sol)
     if disordered:
         bodies = lambda ex, res, pu, rest, load: _bodies_disordered(ex, res, pu, rest, load, temp)
     else:
@@ -629,17 +697,32 @@ def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, ste
     sign = jnp.asarray([1.0, -1.0, 1.0, -1.0], p.dtype).reshape(4, 1, 1, 1)
 
     # 3. Bodies and proposing probabilities Pc(y) = rho beta (fire vac(y+1) + p(y+1) Pc(y+1)) (given the grain).
-    push_d = pushes[np.array([0, 0, 1, 1])] * sign  # the push towards each direction
-    pushed = (f.carry > 0) | (push_d > 0)
-    pi, beta, fire = zip(*gm(bodies, V(push_d - f.resist[None]), V(every(f.resist)), V(pushed), V(every(f.at_rest)),
-                              V(every(f.load))))
-    rho = V(jnp.where(pushed, f.rho[None], 0.0))
+    # The step thrust is resolved over the four states of a grain's two side cells (_side_mixture): the
+    # pushed probability P_d scales the resting probability, and the push given pushed enters the excess.
+    load_d = f.push[np.array([0, 0, 1, 1])] * sign  # the push towards each direction, without the thrust
+    if step_thrust:
+        slope, side_vac = _step_sides3d(p, sol)
+        p_push, p_head, p_member, push_d = _side_mixture(load_d, f.carry, f.at_rest[None], slope, side_vac)
+        # The expected signed thrust along each axis (the scores of step 4).
+        pushes = f.push + f.at_rest[None] * jnp.stack([side_vac[2 * a] * slope[2 * a]
+                                                       - side_vac[2 * a + 1] * slope[2 * a + 1] for a in (0, 1)])
+    else:
+        pushes, push_d = f.push, load_d
+        p_push = p_head = p_member = ((f.carry > 0) | (load_d > 0)).astype(p.dtype)
+    pushed = p_push > 0
+    _, beta, fire = zip(*gm(bodies, V(push_d - f.resist[None]), V(every(f.resist)), V(pushed),
+                             V(f.at_rest[None] * p_push), V(every(f.load))))
+    # The head and member forms (given the cell towards d vacant / a grain): a head's terms read the first,
+    # a member's (the next cell a grain of the body) the second.
+    given = lambda a, cond: V(jnp.where(pushed, a[None] * cond, 0.0))
+    rho_h, rho_m = given(f.rho, p_head), given(f.rho, p_member)
+    link_h = gm(jnp.multiply, given(f.at_rest, p_head), beta)
+    link = gm(jnp.multiply, given(f.at_rest, p_member), beta)
     vac_v, p_v = V(every(vac)), V(every(p))
-    link = gm(jnp.multiply, pi, beta)
 
     def proposing(fire_q):
-        return U(gm(lambda r, b, fq, va, pp: affine_walk(r * b * fq * nxt(va), r * b * nxt(pp), reverse=True),
-                    rho, beta, fire_q, vac_v, p_v))
+        return U(gm(lambda rh, rm, b, fq, va, pp: affine_walk(rh * b * fq * nxt(va), rm * b * nxt(pp), reverse=True),
+                    rho_h, rho_m, beta, fire_q, vac_v, p_v))
 
     # 4. Squeeze (conditional), then the proposing unsqueezed memberships M_x, M_y.
     kill_sq = V(proposing(fire)[opp])
@@ -655,13 +738,13 @@ def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, ste
     q = gm(lambda kk, lk: _survival(kk, prv(lk)), kill, link)
 
     # 6. Acceptance: the target free of gravity winners, shared uniformly with the other directions' heads.
-    prop = U(gm(lambda lk, fi, qq: lk * fi * qq, link, fire, q))  # unconditional, proposing into y + e_d
+    prop = U(gm(lambda lk, fi, qq: lk * fi * qq, link_h, fire, q))  # unconditional, proposing into y + e_d
     rival = [neighbour(prop[j], tuple(-o for o in unit[j]), 0.0) for j in range(4)]  # at the target
     share = jnp.stack([uniform_share([rival[i] for i in range(4) if i != j]) for j in range(4)])
     acc = gm(lambda fi, qq, fs: fi * qq * nxt(fs), fire, q, V(free0[None] * share))
 
     def trains(scale):
-        return U(gm(lambda s, lk, a: affine_walk(s * lk * a, s * lk, reverse=True), scale, link, acc))
+        return U(gm(lambda s, lh, lk, a: affine_walk(s * lh * a, s * lk, reverse=True), scale, link_h, link, acc))
 
     # 7. The exclusivity guard.
     avail = jnp.maximum(p - grav_out, 0.0)
@@ -670,7 +753,7 @@ def _relaxed_friction_step3d(p, friction, solid=None, *, tau=None, k=PUSH_K, ste
     r = jnp.where(over, avail / jnp.where(over, total, 1.0), 1.0)
     t_d = trains(V(every(r)))
     link_eff = U(link) * r[None]
-    heads = U(acc) * link_eff
+    heads = U(acc) * U(link_h) * r[None]
     head_in = functools.reduce(jnp.add, [neighbour(heads[j], tuple(-o for o in unit[j]), 0.0) for j in range(4)])
 
     # 8. Carried stacks, bottom-up over layers.
