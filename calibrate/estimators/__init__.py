@@ -10,6 +10,9 @@
   gradient on the exact lattice with random friction decisions;
 * :mod:`calibrate.estimators.coupled` -- coupled alternative paths
   (StochasticAD-style) on the same random-decision lattice;
+* :mod:`calibrate.estimators.quenched_score` -- the score-function gradient
+  of the exact disordered CA itself, its quenched per-site normals the
+  noise (the directions it can differentiate: its module docstring);
 * :mod:`calibrate.estimators.gradcheck` -- every estimator, and a small
   CRN finite difference, against central finite differences of the exact
   disordered ensemble with common random numbers.

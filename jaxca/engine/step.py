@@ -188,7 +188,7 @@ def check_shape(scene: Scene, rule: Rule):
         raise ValueError(f"rule {rule.name!r} is {rule.ndim}-D but scene {scene.name!r} is {scene.ndim}-D")
 
 
-def make_step(scene: Scene, rule: Rule, with_aux: bool = False):
+def make_step(scene: Scene, rule: Rule, with_aux: bool = False, with_reads: bool = False):
     """Build the pure one-step update of ``rule`` on ``scene``.
 
     Returns:
@@ -201,6 +201,11 @@ def make_step(scene: Scene, rule: Rule, with_aux: bool = False):
     A rule with ``extra_bits > 0`` gets that many more random bits per cell
     in a plane of their own, after all others (``Context.extra``), so the
     bits of every other field are unchanged.
+
+    ``with_reads`` (the friction rule only, :meth:`jaxca.rules.friction.FrictionRule.site_reads`):
+    the step also returns which cells' factor-scaled coefficients entered a
+    threshold test, ``(state, reads)`` or ``(state, aux, reads)`` with
+    ``with_aux``; the trajectory is the same bit for bit.
     """
     check_shape(scene, rule)
     solid_at = scene.solid_fn()
@@ -227,9 +232,13 @@ def make_step(scene: Scene, rule: Rule, with_aux: bool = False):
         choice, aux = materialise(rule.propose(ctx), t)
         prio = [None if p is None else bit_field(bits, p) for p in prio_spec]
         acc = materialise(accept(choice, rule.moves, rule.ranks, prio), t)
-        movers = rule.followers(ctx, aux, acc)
+        if with_reads:
+            movers, reads = rule.followers(ctx, aux, acc, reads=True)
+        else:
+            movers = rule.followers(ctx, aux, acc)
         new_occ, arriving = commit(occ, movers, rule.moves)
         new = State(new_occ, t + 1, arriving if rule.tracks_motion else None)
-        return (new, aux) if with_aux else new
+        out = (new,) + ((aux,) if with_aux else ()) + ((reads,) if with_reads else ())
+        return out if len(out) > 1 else new
 
     return step

@@ -108,11 +108,20 @@ def disorder_factor(site, sigma):
     scalar >= 0.  Returns float32 of ``site``'s shape, finite; exactly 1
     everywhere at sigma = 0.
     """
-    u = ((site >> (32 - DISORDER_U_BITS)).astype(jnp.float32) + 0.5) * jnp.float32(2.0 ** -DISORDER_U_BITS)
-    upper = u > 0.5
-    xi = jnp.where(upper, -jax.scipy.special.ndtri(1.0 - u), jax.scipy.special.ndtri(jnp.where(upper, 0.5, u)))
+    xi = disorder_normal(site)
     sigma = jnp.asarray(sigma, jnp.float32)
     return jnp.exp(sigma * xi - 0.5 * sigma * sigma)
+
+
+def disorder_normal(site):
+    """Each site's standard normal ``xi = Phi^-1(u)`` behind :func:`disorder_factor` (float32 of ``site``'s shape).
+
+    Exactly symmetric, ``|xi| <= 5.29``: the score-function estimator of the
+    quenched model (:mod:`calibrate.estimators.quenched_score`) reads it.
+    """
+    u = ((site >> (32 - DISORDER_U_BITS)).astype(jnp.float32) + 0.5) * jnp.float32(2.0 ** -DISORDER_U_BITS)
+    upper = u > 0.5
+    return jnp.where(upper, -jax.scipy.special.ndtri(1.0 - u), jax.scipy.special.ndtri(jnp.where(upper, 0.5, u)))
 
 
 CARRY_TOL = 1e-5
@@ -435,11 +444,20 @@ class FrictionRule(Rule):
             head_m = line_unview(in_m & (end_m == idx), axis, True, shape)
             slide = self.first_slide + 2 * a
             choice = jnp.where(choice > 0, choice, jnp.where(head_p, slide, jnp.where(head_m, slide + 1, 0)))
-        # aux: (in_p, end_p, in_m, end_m) per axis in the line views, the contact mu, log pi.
-        aux = tuple(x for t in trains for x in t) + (f.contact_mu, functools.reduce(jnp.add, logps))
+        # aux: (in_p, end_p, in_m, end_m) per axis in the line views, the resting grains, the contact mu, log pi.
+        aux = tuple(x for t in trains for x in t) + (f.at_rest, f.contact_mu, functools.reduce(jnp.add, logps))
         return choice.astype(jnp.int8), aux
 
-    def followers(self, ctx, aux, accepted):
+    def followers(self, ctx, aux, accepted, reads=False):
+        """The movers of every move (trains and carried stacks, module docstring steps 6 and 7).
+
+        With ``reads`` (static) it returns ``(movers, reads)`` instead, the
+        movers unchanged bit for bit: ``reads`` maps each coefficient whose
+        value the disorder factor scales (``mu_grain``, ``mu_floor``, and with
+        dynamic friction ``mu_grain_dynamic``, ``mu_floor_dynamic``) to the
+        bool lattice of the cells whose factor-scaled contact mu of that
+        coefficient entered a threshold test this step (:meth:`site_reads`).
+        """
         shape = ctx.occ.shape
         contact_mu = aux[-2]
         goes = []
@@ -451,7 +469,41 @@ class FrictionRule(Rule):
             goes.append(line_unview(in_m & jnp.take_along_axis(acc_m, end_m, axis=-1), axis, True, shape))
         out = list(accepted)
         goes = materialise(goes, ctx.t)
-        out[self.first_slide - 1:] = _carry_stacks(ctx, accepted, self.moves, goes, contact_mu)
+        if not reads:
+            out[self.first_slide - 1:] = _carry_stacks(ctx, accepted, self.moves, goes, contact_mu)
+            return out
+        out[self.first_slide - 1:], gated = _carry_stacks(ctx, accepted, self.moves, goes, contact_mu, gated=True)
+        return out, self.site_reads(ctx, aux[-3], gated)
+
+    def site_reads(self, ctx, at_rest, gated):
+        """Which cells' factor-scaled coefficients entered a threshold test this step, per coefficient.
+
+        A cell's contact mu (:func:`jaxca.forces.contact_mu`, times its
+        disorder factor) enters the step in two places only: ``C = mu N`` of
+        a *resting grain* (``at_rest``), which feeds the Lindley carries (a
+        ``max(0, .)``), the pushed chains and the body test ``sum (D - C) >
+        tol``, the wall's normal force and, in 3D, the x-or-y choice; and
+        the carried-stack gate (``gated``: the candidates, grains resting on
+        a sliding grain and making no move of their own, whose ``cmu >= m``
+        was compared; the body's side of the gate is a train cell, a resting
+        grain).  Everywhere else the contact mu is multiplied by a zero load
+        or masked out, so the cell's factor is not read.  The coefficient a
+        read cell reads is ``mu_floor`` where the cell below is solid (or
+        the floor) and not glued, ``mu_grain`` elsewhere; with dynamic
+        friction the ``_dynamic`` one where the grain is in motion.  The wall
+        coefficient is not scaled by the factor (docs/friction-model.md
+        section 11) and has no entry.  Returns ``{name: bool lattice}``.
+        """
+        from jaxca.forces import below
+
+        solid = ctx.solid if ctx.solid is not None else jnp.zeros_like(ctx.occ)
+        glued = ctx.glued if ctx.glued is not None else jnp.zeros_like(ctx.occ)
+        floor = below(solid, True) & ~below(glued, False)
+        read = at_rest | gated
+        out = {"mu_grain": read & ~floor, "mu_floor": read & floor}
+        if self.dynamic:
+            out = {k: v for n, m in out.items()
+                   for k, v in ((n, m & ~ctx.moving), (n + "_dynamic", m & ctx.moving))}
         return out
 
 
@@ -486,7 +538,7 @@ def at_run_end(member, value):
     return scan_x(walk, jnp.zeros_like(member[..., 0]), (member, value), reverse=True)
 
 
-def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
+def _carry_stacks(ctx, accepted, moves, goes, contact_mu, gated=False):
     """Grains resting on a sliding grain slide with it, bottom-up over layers (module docstring, step 7).
 
     A grain whose cell below (B) slides in direction j and that makes no
@@ -501,7 +553,9 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
     so every cell receives at most one grain.
 
     ``goes``: the train movers per direction (+x, -x[, +y, -y]).  Returns
-    the movers of the slide moves, trains and carried stacks together.
+    the movers of the slide moves, trains and carried stacks together; with
+    ``gated`` (static) also the bool lattice of the candidates whose
+    contact mu the gate (a) compared, as ``(movers, gated)``.
     """
     occ = ctx.occ
     taken = functools.reduce(
@@ -520,7 +574,8 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
         belows, mus = carry
         o, bz, fr, trains, cmu = x
         # cmu: the candidate's own contact mu, grain on grain (mu_grain, times its site's disorder factor).
-        cands = [o & b & ~bz & (cmu >= m) for b, m in zip(belows, mus)]
+        tested = [o & b & ~bz for b in belows]
+        cands = [c & (cmu >= m) for c, m in zip(tested, mus)]
         # In each direction's view (moving towards +last axis): the runs of carried or sliding grains.
         c_v = [view(c, j) for j, c in enumerate(cands)]
         t_v = [view(t, j) for j, t in enumerate(trains)]
@@ -538,13 +593,17 @@ def _carry_stacks(ctx, accepted, moves, goes, contact_mu):
         moving = [t | (c & unview(r & k, j)) for j, (c, t, r, k) in enumerate(zip(cands, trains, runs, ok))]
         # The body's contact mu rides up the stack; a train cell starts its own.
         new_mus = [jnp.where(t, cmu, m) for t, m in zip(trains, mus)]
+        if gated:
+            return (moving, new_mus), (jnp.stack(moving), functools.reduce(jnp.logical_or, tested))
         return (moving, new_mus), jnp.stack(moving)
 
     layer_shape = occ.shape[1:]
     zb = [jnp.zeros(layer_shape, bool)] * len(dirs)
     zm = [jnp.zeros(layer_shape, contact_mu.dtype)] * len(dirs)
-    _, mv = jax.lax.scan(layer, (zb, zm), (occ, busy, free, jnp.stack(goes, axis=1), contact_mu))
-    return [mv[:, j] for j in range(len(dirs))]
+    _, ys = jax.lax.scan(layer, (zb, zm), (occ, busy, free, jnp.stack(goes, axis=1), contact_mu))
+    mv = ys[0] if gated else ys
+    movers = [mv[:, j] for j in range(len(dirs))]
+    return (movers, ys[1]) if gated else movers
 
 
 def _no_squeezed(in_train, end, squeezed):
