@@ -63,7 +63,7 @@ def _run(scene, rule, fr, key, steps, with_reads, bits=None):
 CASES = [
     (WALLED, False, Friction(0.5, 0.3, 0.4, sigma=0.3)),
     (WALLED, True, Friction(0.5, 0.3, 0.4, sigma=0.3, **DYN)),
-    (TINY3, False, Friction(0.5, 0.3, sigma=0.3)),
+    pytest.param(TINY3, False, Friction(0.5, 0.3, sigma=0.3), marks=pytest.mark.slow),  # 3D: its compile is long
 ]
 
 
