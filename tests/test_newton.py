@@ -198,7 +198,10 @@ class _LuckyFarSample:
             h[i, :] += np.where(np.arange(seeds) < 4, 0.0 if np.array_equal(x, self.x0) else 3.5, 3.5)
         return {"width_all": w, "height_all": h, "width_mm": w.mean(1), "height_mm": h.mean(1),
                 "width_sem": np.zeros(len(xs)), "height_sem": np.zeros(len(xs)),
-                "edge_hit": np.zeros(len(xs)), "members": len(xs) * seeds}
+                "edge_hit": np.array([float(self.edge_at_x0 and seeds > 4 and np.array_equal(x, self.x0)) for x in xs]),
+                "members": len(xs) * seeds}
+
+    edge_at_x0 = False  # on the near mode's members
 
     def loss(self, width_mm, height_mm):
         from calibrate.loss import loss
@@ -228,3 +231,18 @@ def test_a_near_iterate_worse_than_a_lucky_far_sample_returns_to_it_and_measures
     assert "back to it, measured on 8" in notes[1], notes[1]
     assert s.best.near and np.array_equal(s.best.x, problem.x0), s.best
     assert solver.done(s) and k < 7, notes
+
+
+def test_a_far_best_that_reaches_the_edge_on_the_near_members_stops_the_search():
+    from calibrate.fit.config import NewtonConfig
+    from calibrate.fit.newton import NewtonSolver
+
+    problem, solver = _LuckyFarSample(), NewtonSolver(NewtonConfig(iters=8, seeds=8))
+    problem.edge_at_x0 = True
+    s = solver.init(problem)
+    for k in range(8):
+        s, step = solver.step(problem, s, k)
+        if solver.done(s):
+            break
+    assert k == 2 and "domain's edge" in s.stop, (k, s.stop)  # far start, near step, the start again: stop
+    assert not s.best.near and np.array_equal(s.best.x, problem.x0)

@@ -26,7 +26,8 @@ point is kept in the bounds.
   mode's members; if it is worse, the next point is the far best itself,
   measured again in the near mode and accepted as such (the far mode's few
   members are a coarse sample: halving towards a point that only they
-  measured could go on to the iteration cap).
+  measured could go on to the iteration cap).  If grains reach the
+  domain's edge there on the near mode's members, the search stops.
   In the near mode that happens only after a step predicted to move the
   crest by a cell or more (the crest is not linear over it); a smaller
   rejected step stops the search.
@@ -215,7 +216,10 @@ class NewtonSolver(Solver):
                 + "; ".join(f"d(width, height)/d{n} {jac[0, j]:+.1f}, {jac[1, j]:+.1f} mm" for j, n in enumerate(names))
                 + f"; {note}; ")
         x_new = best.x.copy() if s.near and not accepted and not best.near else np.clip(s.x + upd, lo, hi)
-        if s.near and not accepted and best.near and np.all(np.abs(best.jac @ (s.x - best.x)) < CELL_MM):
+        if s.near and not accepted and not best.near and np.array_equal(s.x, best.x):  # it would come back again
+            stop = (f"stopped at iteration {k + 1}: the far best, measured again on {n_seeds} members, has grains at"
+                    " the domain's edge; it is kept as measured on its far members")
+        elif s.near and not accepted and best.near and np.all(np.abs(best.jac @ (s.x - best.x)) < CELL_MM):
             stop = (f"stopped at iteration {k + 1}: a step predicted to move the crest by less than a cell made"
                     " the sample's loss worse, so its noise outweighs what is left to gain; the best iterate is kept")
         elif s.near and accepted and not np.any(jac):
