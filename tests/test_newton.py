@@ -195,13 +195,15 @@ class _LuckyFarSample:
         w = np.array([[150.0 - 60.0 * (x[0] - 0.5)] * seeds for x in xs])
         h = np.full((len(xs), seeds), 30.0)
         for i, x in enumerate(xs):  # members beyond the far mode's are one cell high everywhere, those at x0 not
-            h[i, :] += np.where(np.arange(seeds) < 4, 0.0 if np.array_equal(x, self.x0) else 3.5, 3.5)
+            at_x0 = np.array_equal(x, self.x0)
+            h[i, :] += np.where(np.arange(seeds) < 4, 0.0 if at_x0 else 3.5, self.rest_at_x0 if at_x0 else 3.5)
         return {"width_all": w, "height_all": h, "width_mm": w.mean(1), "height_mm": h.mean(1),
                 "width_sem": np.zeros(len(xs)), "height_sem": np.zeros(len(xs)),
                 "edge_hit": np.array([float(self.edge_at_x0 and seeds > 4 and np.array_equal(x, self.x0)) for x in xs]),
                 "members": len(xs) * seeds}
 
     edge_at_x0 = False  # on the near mode's members
+    rest_at_x0 = 3.5  # the height offset of the members beyond the far mode's at x0
 
     def loss(self, width_mm, height_mm):
         from calibrate.loss import loss
@@ -245,4 +247,23 @@ def test_a_far_best_that_reaches_the_edge_on_the_near_members_stops_the_search()
         if solver.done(s):
             break
     assert k == 2 and "domain's edge" in s.stop, (k, s.stop)  # far start, near step, the start again: stop
-    assert not s.best.near and np.array_equal(s.best.x, problem.x0)
+    assert s.best.near and s.best.k == 1 and "iteration 2) had none, and is kept" in s.stop  # the edge-free one
+
+
+def test_a_far_best_worse_than_the_first_near_iterate_on_the_near_members_gives_way_to_it():
+    from calibrate.fit.config import NewtonConfig
+    from calibrate.fit.newton import NewtonSolver
+
+    problem, solver = _LuckyFarSample(), NewtonSolver(NewtonConfig(iters=8, seeds=8))
+    problem.rest_at_x0 = 10.0  # x0 is lucky on the far members only: on all 8 the first near iterate beats it
+    s, xs, notes = solver.init(problem), [], []
+    for k in range(8):
+        xs.append(s.x.copy())
+        s, step = solver.step(problem, s, k)
+        notes.append(step.text)
+        if solver.done(s):
+            break
+    assert "back to it, measured on 8" in notes[1] and np.array_equal(xs[2], problem.x0), notes[:3]
+    assert "worse on 8 members than iteration 2: back to it" in notes[2], notes[2]
+    assert np.array_equal(xs[3], xs[1])  # the first near iterate, measured again and then stepped from
+    assert s.best.near and not np.array_equal(s.best.x, problem.x0)

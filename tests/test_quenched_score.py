@@ -11,7 +11,7 @@ from calibrate.estimators.quenched_score import compiled_members, quenched_score
 from calibrate.judge import crest_at
 from jaxca import Friction, scenes
 from jaxca.engine import State, ensemble_keys, make_step, resolve_params
-from jaxca.rules import threshold_rule
+from jaxca.rules import MOORE, threshold_rule
 
 TINY = scenes.cylinder(5, 4, margin=8)  # 20 grains, settles in under 10 steps
 WALLED = scenes.cylinder(5, 4, margin=8, lift_speed=0.25)  # the pipe's walls stand for 16 steps
@@ -102,8 +102,9 @@ def test_sites_never_read_do_not_change_the_run(scene, dynamic, fr):
 
 
 def test_the_estimate_agrees_with_a_many_member_finite_difference():
-    """d E[crest] / d mu_grain and d mu_floor on the tiny scene: the score against a CRN central difference
-    (half step 0.02, 8192 members), within 4 combined standard errors."""
+    """d E[crest] / d mu_grain on the tiny scene: the score against a CRN central difference (half step 0.02,
+    8192 members), within 4 combined standard errors.  (mu_floor's derivatives there are too small for a
+    sem under a quarter of them at this size; docs/gradcheck/quenched_score/run.py bias checks them.)"""
     fr = Friction(mu_grain=0.6, mu_floor=0.3, sigma=0.2)
     est = quenched_score_gradient(TINY, fr, seeds=8192, seed=11, steps=20)
     assert est["settled_fraction"] == 1.0 and all(est["exact"].values())
@@ -152,3 +153,7 @@ def test_bad_inputs():
         quenched_score_gradient(TINY, Friction(0.6, 0.3), seeds=4, steps=5)
     with pytest.raises(ValueError, match=">= 2 seeds"):
         quenched_score_gradient(TINY, Friction(0.6, 0.3, sigma=0.2), seeds=1, steps=5)
+    with pytest.raises(ValueError, match="mu_floor = 0 cannot be scaled"):
+        quenched_score_gradient(TINY, Friction(0.6, 0.0, sigma=0.2), seeds=4, steps=5)
+    with pytest.raises(ValueError, match="has no site reads"):
+        make_step(TINY, MOORE, with_reads=True)

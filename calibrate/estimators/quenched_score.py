@@ -206,6 +206,12 @@ def quenched_score_gradient(scene, friction: Friction, *, target: Target = EXPER
     if not float(np.asarray(friction.sigma)) > 0:
         raise ValueError("the quenched score needs friction disorder: sigma > 0 (its xi are the noise)")
     dynamic = friction.dynamic
+    full = friction.resolved()
+    zero = [c for cs in directions(dynamic).values() if len(cs) == 1 for c in cs
+            if not float(np.asarray(getattr(full, c))) > 0]
+    if zero:
+        raise ValueError(f"the quenched score scales a coefficient: {zero[0]} = 0 cannot be scaled (its derivative"
+                         " is not a score there); use a finite difference")
     rule = threshold_rule(scene.ndim, True, dynamic)
     p = resolve_params(scene, rule, {"friction": friction}, 1)
     params = jax.tree.map(lambda v: v[0], p)

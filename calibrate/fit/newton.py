@@ -27,7 +27,8 @@ point is kept in the bounds.
   measured again in the near mode and accepted as such (the far mode's few
   members are a coarse sample: halving towards a point that only they
   measured could go on to the iteration cap).  If grains reach the
-  domain's edge there on the near mode's members, the search stops.
+  domain's edge there on the near mode's members, the search stops, with
+  the first near iterate as the fit if it had none.
   In the near mode that happens only after a step predicted to move the
   crest by a cell or more (the crest is not linear over it); a smaller
   rejected step stops the search.
@@ -151,6 +152,7 @@ class NewtonState(NamedTuple):
     last: np.ndarray | None  # the last accepted near step
     best: Best | None
     stop: str | None  # why the search stopped, once it has
+    trial: Best | None = None  # the first near iterate, when it lost to the far best on the far members only
 
 
 def _clip(max_step):
@@ -188,12 +190,13 @@ class NewtonSolver(Solver):
             accepted = True
         elif s.near == s.best.near:
             accepted = ls <= s.best.loss
-        elif np.array_equal(s.x, s.best.x):  # the far best, measured again in the near mode: the near best
-            accepted = edge == 0
+        elif np.array_equal(s.x, s.best.x):  # the far best, measured again in the near mode: the near best, unless
+            accepted = edge == 0 and (s.trial is None or ls <= s.trial.loss)  # the first near iterate beat it there
         else:  # the first near iterate: compared with the far best on the far mode's members (a subset of its own)
             sub = [float(np.mean(ev[f"{q}_all"][0][:coarse])) for q in ("width", "height")]
             accepted = edge == 0 and float(problem.loss(*sub)) <= s.best.loss
-        best, trust, opt, last, near, stop = s.best, s.trust, s.opt, s.last, s.near, None
+        best, trust, opt, last, near, stop, trial = s.best, s.trust, s.opt, s.last, s.near, None, s.trial
+        go_to = best.x if s.near and not accepted and best is not None and not best.near else None
         if accepted:
             best = Best(s.x.copy(), ls, jac, k, s.near, sem)
             g = -gauss_newton_step(jac, c, problem.target)  # the preconditioned gradient; optax steps along -g
@@ -202,7 +205,17 @@ class NewtonSolver(Solver):
             upd, opt = _clip(cfg.max_step).update(jnp.asarray(g, jnp.float32), _with_trust(opt, trust))
             upd = np.asarray(upd, np.float64)
             note = "step " + ", ".join(f"{d:+.4f}" for d in upd)
+        elif s.near and not best.near and np.array_equal(s.x, best.x):  # the far best loses on the near members
+            upd = np.zeros_like(s.x)
+            if edge:
+                note = f"the far best has grains at the domain's edge on {cfg.seeds} members"
+                best = s.trial or best  # the first near iterate had none there: it is the better fit
+            else:
+                best = s.trial
+                note = f"worse on {cfg.seeds} members than iteration {best.k + 1}: back to it"
+                go_to = best.x
         elif s.near and not best.near:  # back to the far best, to measure it in the near mode
+            trial = Best(s.x.copy(), ls, jac, k, True, sem) if edge == 0 else None
             trust *= 0.5
             upd = best.x - s.x
             note = (f"worse than iteration {best.k + 1} on its {coarse} members: back to it, measured on {cfg.seeds},"
@@ -215,11 +228,12 @@ class NewtonSolver(Solver):
                 f" {'near: central' if s.near else 'far: forward'} differences) at {problem.text(s.x)}; "
                 + "; ".join(f"d(width, height)/d{n} {jac[0, j]:+.1f}, {jac[1, j]:+.1f} mm" for j, n in enumerate(names))
                 + f"; {note}; ")
-        x_new = best.x.copy() if s.near and not accepted and not best.near else np.clip(s.x + upd, lo, hi)
-        if s.near and not accepted and not best.near and np.array_equal(s.x, best.x):  # it would come back again
+        x_new = np.clip(s.x + upd, lo, hi) if go_to is None else np.array(go_to, np.float64)
+        if s.near and not accepted and not s.best.near and np.array_equal(s.x, s.best.x) and edge:  # it would come back
             stop = (f"stopped at iteration {k + 1}: the far best, measured again on {n_seeds} members, has grains at"
-                    " the domain's edge; it is kept as measured on its far members")
-        elif s.near and not accepted and best.near and np.all(np.abs(best.jac @ (s.x - best.x)) < CELL_MM):
+                    " the domain's edge; " + (f"the first near iterate (iteration {best.k + 1}) had none, and is kept"
+                                              if best.near else "it is kept as measured on its far members"))
+        elif s.near and not accepted and s.best.near and np.all(np.abs(best.jac @ (s.x - best.x)) < CELL_MM):
             stop = (f"stopped at iteration {k + 1}: a step predicted to move the crest by less than a cell made"
                     " the sample's loss worse, so its noise outweighs what is left to gain; the best iterate is kept")
         elif s.near and accepted and not np.any(jac):
@@ -234,7 +248,7 @@ class NewtonSolver(Solver):
             if accepted and not np.any(np.abs(upd) >= trust * (1 - 1e-6)):
                 near = True  # the trust region no longer binds: measure the Jacobian properly from here on
         row = TraceRow(problem.fitted(s.x), 0.0, c[0], c[1], ls, edge)
-        return NewtonState(x_new, opt, trust, near, last, best, stop), Step(row, 1, ev["members"], text)
+        return NewtonState(x_new, opt, trust, near, last, best, stop, trial), Step(row, 1, ev["members"], text)
 
     def done(self, s: NewtonState) -> bool:
         return s.stop is not None

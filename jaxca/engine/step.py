@@ -208,6 +208,8 @@ def make_step(scene: Scene, rule: Rule, with_aux: bool = False, with_reads: bool
     ``with_aux``; the trajectory is the same bit for bit.
     """
     check_shape(scene, rule)
+    if with_reads and not hasattr(rule, "site_reads"):
+        raise ValueError(f"rule {rule.name!r} has no site reads (with_reads is for the friction rule)")
     solid_at = scene.solid_fn()
     planes, coin_spec, prio_spec = bit_layout(rule.coin_bits, rule.ranks)
     extra_spec = None
