@@ -17,14 +17,14 @@ def test_gradient_check_rows_and_the_sign_where_the_fd_is_clearly_non_zero(tmp_p
     """On the small scene at (0.9, 0.2), sigma 0.2: dW/dmu_floor is clearly negative (the run-out flank);
     every 2D estimator of the disordered CA must get its sign."""
     pt = {"mu_grain": 0.9, "mu_floor": 0.2}
-    r = gradient_check(2, [pt], batch=16, max_seeds=32, scene=SMALL, only=["fd_small", "twin", "pathwise"],
+    r = gradient_check(2, [pt], batch=16, max_seeds=32, scene=SMALL, only=["fd_small", "twin", "pathwise", "quenched_score"],
                        target=Target(150.0, 30.0), progress=False)
     assert len(r["rows"]) == 4 and {(x["coefficient"], x["quantity"]) for x in r["rows"]} == {
         (n, q) for n in ("mu_grain", "mu_floor") for q in ("width", "height")}
     for row in r["rows"]:
         assert np.isfinite(row["fd"]) and row["sem"] >= 0 and row["seeds"] in (16, 32)
         assert row["scored"] == (abs(row["fd"]) >= 3 * row["sem"])
-        for k in ("fd_small", "twin", "pathwise"):
+        for k in ("fd_small", "twin", "pathwise", "quenched_score"):  # the quenched score: too noisy for the sign below
             assert np.isfinite(row[k]["value"]) and row[k]["bias"] == pytest.approx(row[k]["value"] - row["fd"])
             assert (row[k]["sign_ok"] is None) == (not row["scored"])
     flank = next(x for x in r["rows"] if x["coefficient"] == "mu_floor" and x["quantity"] == "width")

@@ -27,9 +27,12 @@ unit mu):
 * ``score`` -- the score-function estimator of the random-decision rule
   (:mod:`calibrate.estimators.score`, slide probability sigmoid(E / tau));
 * ``coupled`` -- the coupled-alternative-path estimator of the same
-  random-decision rule (:mod:`calibrate.estimators.coupled`).
+  random-decision rule (:mod:`calibrate.estimators.coupled`);
+* ``quenched_score`` -- the score function of the quenched disordered CA
+  itself, the model of the reference (:mod:`calibrate.estimators.quenched_score`;
+  it holds mu_wall, which the check's points tie to mu_floor).
 
-The last two differentiate a different model (per-step random decisions,
+``score`` and ``coupled`` differentiate a different model (per-step random decisions,
 not the quenched field); their bias against the reference is measured here
 as for the others.  Each estimator's bias (estimate - FD), its own standard
 error (the variance; 0 for the deterministic twin), and its wall time per
@@ -57,6 +60,10 @@ from jaxca.coefficients import Friction, check_field
 from jaxca.timing import timed
 
 NAMES = ("mu_grain", "mu_floor")
+QUENCHED_STEPS = {2: 400, 3: 100}
+"""The quenched score's fixed horizon per dimension (steps).  Measured: on the calibration scene at mu (0.3, 0.3),
+below every point of the 2D grid, all 256 members have settled by step 400; on the small 3D scene the slowest of
+64 members at (0.48, 0.43) settles by step 16 (docs/gradcheck/cost_scaling.md)."""
 QUANTITIES = ("width", "height")
 DEFAULTS = {"h": 0.05, "batch": 128, "max_seeds": 512}
 """The check's settings unless told: the finite-difference half step, and the reference's members per round and
@@ -172,6 +179,7 @@ def estimators():
     """``{name: fn(scene, point, sigma, seed) -> {name: ([dW, dH], [semW, semH])}}`` (2D and 3D scenes)."""
     from calibrate.estimators.coupled import coupled_gradient
     from calibrate.estimators.pathwise import pathwise_gradient
+    from calibrate.estimators.quenched_score import quenched_score_gradient
     from calibrate.estimators.relaxed import relaxed_gradient
     from calibrate.estimators.score import score_gradient
 
@@ -197,12 +205,19 @@ def estimators():
             out[n] = (a.mean(axis=0).tolist(), (a.std(axis=0, ddof=1) / np.sqrt(batches)).tolist())
         return out
 
+    def quenched_score(scene, pt, sigma, seed, seeds=256):
+        # The model the reference differentiates; run to a horizon every member settles by (settled_fraction)
+        r = quenched_score_gradient(scene, _friction(pt, sigma), seeds=seeds, seed=seed,
+                                    steps=QUENCHED_STEPS[scene.ndim])
+        return {n: (r["dcrest"][n], r["dcrest_sem"][n]) for n in NAMES}
+
     def coupled(scene, pt, sigma, seed, seeds=64, tau=0.05, steps=150):
         r = coupled_gradient(scene, _friction(pt), tau=tau, seeds=seeds, seed=seed, steps=steps, names=NAMES)
         pick = lambda d, n: [d["width_mm"][n], d["height_mm"][n]]
         return {n: (pick(r["dcrest"], n), pick(r["dcrest_sem"], n)) for n in NAMES}
 
-    return {"fd_small": fd_small, "score": score, "twin": twin, "pathwise": pathwise, "coupled": coupled}
+    return {"fd_small": fd_small, "score": score, "twin": twin, "pathwise": pathwise, "coupled": coupled,
+            "quenched_score": quenched_score}
 
 
 def check_settings(dim, *, sigma, h, batch, max_seeds):
