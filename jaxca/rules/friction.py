@@ -80,7 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxca.coefficients import COEFFICIENTS, DYNAMIC, Friction
-from jaxca.forces import PUSH_K, directions, force_pass, offset
+from jaxca.forces import PUSH_K, below, directions, force_pass, offset
 from jaxca.lattice import grouped, line_unview, line_view, neighbour, scan_x, shift_x
 from jaxca.rules.base import Rule, materialise
 from jaxca.rules.moore import MOORE
@@ -494,8 +494,6 @@ class FrictionRule(Rule):
         coefficient is not scaled by the factor (docs/friction-model.md
         section 11) and has no entry.  Returns ``{name: bool lattice}``.
         """
-        from jaxca.forces import below
-
         solid = ctx.solid if ctx.solid is not None else jnp.zeros_like(ctx.occ)
         glued = ctx.glued if ctx.glued is not None else jnp.zeros_like(ctx.occ)
         floor = below(solid, True) & ~below(glued, False)
